@@ -1,0 +1,356 @@
+"""
+Compiled kernels of the KCP projection (numba).
+
+These are the same equations as `kc_ros.constraints.Constraints` and
+`kc_ros.projector.Projector` (the NumPy reference, which the tests compare
+them with), written as scalar loops so that one frame of a small model costs
+microseconds rather than the overhead of hundreds of NumPy calls.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline='always')
+def _pt(q, const, i, dim, n_pts, out):
+    """Position of extended point i (coordinate point, fixed or pseudo-point) into out."""
+    if i < n_pts:
+        out[0] = q[i * dim]
+        out[1] = q[i * dim + 1]
+        out[2] = q[i * dim + 2] if dim == 3 else 0.0
+    else:
+        k = i - n_pts
+        out[0] = const[k, 0]
+        out[1] = const[k, 1]
+        out[2] = const[k, 2]
+
+
+@njit(cache=True, inline='always')
+def _vel(qd, i, dim, n_pts, out):
+    if i < n_pts:
+        out[0] = qd[i * dim]
+        out[1] = qd[i * dim + 1]
+        out[2] = qd[i * dim + 2] if dim == 3 else 0.0
+    else:
+        out[0] = 0.0
+        out[1] = 0.0
+        out[2] = 0.0
+
+
+@njit(cache=True, inline='always')
+def _add_grad(J, row, i, g, sign, dim, n_pts):
+    if i < n_pts:
+        for c in range(dim):
+            J[row, i * dim + c] += sign * g[c]
+
+
+@njit(cache=True, inline='always')
+def _cross(x, y, out):
+    out[0] = x[1] * y[2] - x[2] * y[1]
+    out[1] = x[2] * y[0] - x[0] * y[2]
+    out[2] = x[0] * y[1] - x[1] * y[0]
+
+
+@njit(cache=True, inline='always')
+def _dot3(x, y):
+    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+
+@njit(cache=True)
+def evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, want_jac):
+    """Phi(q) into phi and, if want_jac, Phi_q into J (overwritten)."""
+    nd = pairs.shape[0]
+    na = angp.shape[0]
+    n = q.size
+    if want_jac:
+        J[:, :] = 0.0
+    pa = np.empty(3)
+    pb = np.empty(3)
+    d = np.empty(3)
+    for k in range(nd):
+        _pt(q, const, pairs[k, 0], dim, n_pts, pa)
+        _pt(q, const, pairs[k, 1], dim, n_pts, pb)
+        for c in range(3):
+            d[c] = pa[c] - pb[c]
+        phi[k] = _dot3(d, d) - L2[k]
+        if want_jac:
+            for c in range(3):
+                d[c] *= 2.0
+            _add_grad(J, k, pairs[k, 0], d, 1.0, dim, n_pts)
+            _add_grad(J, k, pairs[k, 1], d, -1.0, dim, n_pts)
+    u = np.empty(3)
+    r = np.empty(3)
+    a = np.empty(3)
+    rxu = np.empty(3)
+    tmp = np.empty(3)
+    g = np.empty(3)
+    for j in range(na):
+        row = nd + j
+        _pt(q, const, angp[j, 1], dim, n_pts, pb)
+        _pt(q, const, angp[j, 0], dim, n_pts, pa)
+        for c in range(3):
+            u[c] = pb[c] - pa[c]
+        _pt(q, const, angp[j, 3], dim, n_pts, pb)
+        _pt(q, const, angp[j, 2], dim, n_pts, pa)
+        for c in range(3):
+            r[c] = pb[c] - pa[c]
+        _pt(q, const, angp[j, 5], dim, n_pts, pb)
+        _pt(q, const, angp[j, 4], dim, n_pts, pa)
+        for c in range(3):
+            a[c] = pb[c] - pa[c]
+        theta = q[n - na + j]
+        cs = math.cos(theta)
+        sn = math.sin(theta)
+        n2 = _dot3(a, a)
+        nn = math.sqrt(n2)
+        _cross(r, u, rxu)
+        S = _dot3(a, rxu) / nn
+        ra = _dot3(r, a)
+        ua = _dot3(u, a)
+        C = _dot3(r, u) - ra * ua / n2
+        phi[row] = S * cs - C * sn
+        if not want_jac:
+            continue
+        # d/du: gS_u = (a x r)/n, gC_u = r - (r.a) a / n^2
+        _cross(a, r, tmp)
+        for c in range(3):
+            g[c] = tmp[c] / nn * cs - (r[c] - ra / n2 * a[c]) * sn
+        _add_grad(J, row, angp[j, 1], g, 1.0, dim, n_pts)
+        _add_grad(J, row, angp[j, 0], g, -1.0, dim, n_pts)
+        # d/dr: gS_r = (u x a)/n, gC_r = u - (u.a) a / n^2
+        _cross(u, a, tmp)
+        for c in range(3):
+            g[c] = tmp[c] / nn * cs - (u[c] - ua / n2 * a[c]) * sn
+        _add_grad(J, row, angp[j, 3], g, 1.0, dim, n_pts)
+        _add_grad(J, row, angp[j, 2], g, -1.0, dim, n_pts)
+        # d/da: gS_a = (r x u - S a / n)/n, gC_a = (-(u.a) r - (r.a) u + 2 (r.a)(u.a) a / n^2)/n^2
+        for c in range(3):
+            gs = (rxu[c] - S / nn * a[c]) / nn
+            gc = (-(ua * r[c] + ra * u[c]) + 2.0 * ra * ua / n2 * a[c]) / n2
+            g[c] = gs * cs - gc * sn
+        _add_grad(J, row, angp[j, 5], g, 1.0, dim, n_pts)
+        _add_grad(J, row, angp[j, 4], g, -1.0, dim, n_pts)
+        J[row, n - na + j] += -S * sn - C * cs
+
+
+@njit(cache=True)
+def convective(q, qd, dim, n_pts, pairs, angp, const, out):
+    """Phidot_q qdot into out: the second derivative of Phi(q + s qd) at s = 0."""
+    nd = pairs.shape[0]
+    na = angp.shape[0]
+    n = q.size
+    va = np.empty(3)
+    vb = np.empty(3)
+    for k in range(nd):
+        _vel(qd, pairs[k, 0], dim, n_pts, va)
+        _vel(qd, pairs[k, 1], dim, n_pts, vb)
+        s = 0.0
+        for c in range(3):
+            s += (va[c] - vb[c]) ** 2
+        out[k] = 2.0 * s
+    pa = np.empty(3)
+    pb = np.empty(3)
+    u = np.empty(3)
+    r = np.empty(3)
+    a = np.empty(3)
+    u1 = np.empty(3)
+    r1 = np.empty(3)
+    a1 = np.empty(3)
+    t1 = np.empty(3)
+    for j in range(na):
+        for vec, dv, i0 in ((u, u1, 0), (r, r1, 2), (a, a1, 4)):
+            _pt(q, const, angp[j, i0 + 1], dim, n_pts, pb)
+            _pt(q, const, angp[j, i0], dim, n_pts, pa)
+            _vel(qd, angp[j, i0 + 1], dim, n_pts, vb)
+            _vel(qd, angp[j, i0], dim, n_pts, va)
+            for c in range(3):
+                vec[c] = pb[c] - pa[c]
+                dv[c] = vb[c] - va[c]
+        theta = q[n - na + j]
+        w = qd[n - na + j]
+        _cross(r, u, t1)
+        P0 = _dot3(a, t1)
+        P1 = _dot3(a1, t1)
+        _cross(r1, u, t1)
+        P1 += _dot3(a, t1)
+        P2 = _dot3(a1, t1)
+        _cross(r, u1, t1)
+        P1 += _dot3(a, t1)
+        P2 += _dot3(a1, t1)
+        _cross(r1, u1, t1)
+        P2 = 2.0 * (P2 + _dot3(a, t1))
+        m0 = _dot3(a, a)
+        m1 = 2.0 * _dot3(a, a1)
+        m2 = 2.0 * _dot3(a1, a1)
+        n0 = math.sqrt(m0)
+        n1 = 0.5 * m1 / n0
+        n2 = (0.5 * m2 - n1 * n1) / n0
+        S0 = P0 / n0
+        S1 = (P1 - S0 * n1) / n0
+        S2 = (P2 - 2.0 * S1 * n1 - S0 * n2) / n0
+        D1 = _dot3(r1, u) + _dot3(r, u1)
+        D2 = 2.0 * _dot3(r1, u1)
+        g0 = _dot3(r, a)
+        k0 = _dot3(u, a)
+        g1 = _dot3(r1, a) + _dot3(r, a1)
+        k1 = _dot3(u1, a) + _dot3(u, a1)
+        g2 = 2.0 * _dot3(r1, a1)
+        k2 = 2.0 * _dot3(u1, a1)
+        E0 = g0 * k0
+        E1 = g1 * k0 + g0 * k1
+        E2 = g2 * k0 + 2.0 * g1 * k1 + g0 * k2
+        F0 = E0 / m0
+        F1 = (E1 - F0 * m1) / m0
+        F2 = (E2 - 2.0 * F1 * m1 - F0 * m2) / m0
+        C0 = _dot3(r, u) - F0
+        C1 = D1 - F1
+        C2 = D2 - F2
+        cs = math.cos(theta)
+        sn = math.sin(theta)
+        c1 = -sn * w
+        s1 = cs * w
+        c2 = -cs * w * w
+        s2 = -sn * w * w
+        out[nd + j] = (S2 * cs + 2.0 * S1 * c1 + S0 * c2) - (C2 * sn + 2.0 * C1 * s1 + C0 * s2)
+
+
+@njit(cache=True)
+def _normal_matrix(J, w_eff, alpha, M):
+    m, n = J.shape
+    M[:, :] = alpha * (J.T @ J)
+    for i in range(n):
+        M[i, i] += w_eff[i]
+
+
+@njit(cache=True)
+def _cholesky(M, L):
+    """Lower Cholesky factor of the SPD matrix M into L (LAPACK for large matrices)."""
+    n = M.shape[0]
+    if n > 40:
+        L[:, :] = np.linalg.cholesky(M)
+        return
+    L[:, :] = 0.0
+    for j in range(n):
+        s = M[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s <= 0.0:
+            raise np.linalg.LinAlgError('matrix not positive definite')
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = M[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+
+
+@njit(cache=True)
+def _chol_solve(L, b, x):
+    """Solve L L^T x = b with L lower triangular."""
+    n = b.size
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@njit(cache=True)
+def _refined(L, J, b, c, alpha, refinements, x):
+    """min (x - x*)^T W (x - x*) s.t. J x + c = 0 (b = W x*), multiplier-refined."""
+    m = J.shape[0]
+    sigma = np.zeros(m)
+    rhs = np.empty(b.size)
+    for _ in range(refinements + 1):
+        rhs[:] = b - J.T @ (alpha * c + sigma)
+        _chol_solve(L, rhs, x)
+        sigma += alpha * (J @ x + c)
+
+
+@njit(cache=True)
+def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_iterations,
+        refinements, eps_weight, dim, n_pts, pairs, L2, angp, const):
+    """One KCP frame; see `kc_ros.projector` for the equations."""
+    n = q_star.size
+    m = pairs.shape[0] + angp.shape[0]
+    w_eff = np.empty(n)
+    target = np.empty(n)
+    wv = np.empty(n)
+    wa = np.empty(n)
+    for i in range(n):
+        if w[i] <= 0.0:
+            w_eff[i] = eps_weight
+            target[i] = q_start[i]
+            wv[i] = 0.0
+            wa[i] = 0.0
+        else:
+            w_eff[i] = w[i]
+            target[i] = q_star[i]
+            wv[i] = w[i] * qd_star[i]
+            wa[i] = w[i] * qdd_star[i]
+    q = q_start.copy()
+    lam = lam.copy()
+    phi = np.empty(m)
+    J = np.empty((m, n))
+    M = np.empty((n, n))
+    L = np.empty((n, n))
+    dq = np.empty(n)
+    evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
+    converged = False
+    iterations = 0
+    for it in range(max_iterations):
+        iterations = it + 1
+        _normal_matrix(J, w_eff, alpha, M)
+        rhs = -w_eff * (q - target) - J.T @ (alpha * phi + lam)      # eq. (10)
+        _cholesky(M, L)
+        _chol_solve(L, rhs, dq)
+        lam += alpha * (phi + J @ dq)                     # lambda += alpha Phi, linearised
+        q += dq
+        evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
+        if np.max(np.abs(dq)) <= dq_tol and np.max(np.abs(phi)) <= phi_tol:
+            converged = True
+            break
+    _normal_matrix(J, w_eff, alpha, M)
+    _cholesky(M, L)
+    qd = np.empty(n)
+    _refined(L, J, wv, np.zeros(m), alpha, refinements, qd)           # eq. (11)
+    conv = np.empty(m)
+    convective(q, qd, dim, n_pts, pairs, angp, const, conv)
+    qdd = np.empty(n)
+    _refined(L, J, wa, conv, alpha, refinements, qdd)                  # eq. (12)
+    res = math.sqrt(np.sum(phi * phi))
+    v = J @ qd
+    vres = math.sqrt(np.sum(v * v))
+    acc = J @ qdd + conv
+    ares = math.sqrt(np.sum(acc * acc))
+    return q, qd, qdd, lam, J, res, vres, ares, iterations, converged
+
+
+@njit(cache=True)
+def angle_values(q, dim, n_pts, angp, const, out):
+    """Angles phi = atan2(S, C) from the points in q (NaN where a point is NaN)."""
+    pa = np.empty(3)
+    pb = np.empty(3)
+    u = np.empty(3)
+    r = np.empty(3)
+    a = np.empty(3)
+    rxu = np.empty(3)
+    for j in range(angp.shape[0]):
+        for vec, i0 in ((u, 0), (r, 2), (a, 4)):
+            _pt(q, const, angp[j, i0 + 1], dim, n_pts, pb)
+            _pt(q, const, angp[j, i0], dim, n_pts, pa)
+            for c in range(3):
+                vec[c] = pb[c] - pa[c]
+        n2 = _dot3(a, a)
+        _cross(r, u, rxu)
+        S = _dot3(a, rxu) / math.sqrt(n2)
+        C = _dot3(r, u) - _dot3(r, a) * _dot3(u, a) / n2
+        out[j] = math.atan2(S, C)

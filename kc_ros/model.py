@@ -1,0 +1,470 @@
+"""
+Model files: load, validate and describe a multibody model.
+
+A model (DESIGN.md, Model file) lists measured markers, fixed ground points,
+unmeasured points (joint centres), links of constant length, rigid bodies
+(clusters whose pairwise distances are constant), angle coordinates and the
+drivers of the KC baseline. The loaded `Model` is immutable; a stream's
+state lives in a `Pipeline`.
+"""
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+import itertools
+import math
+
+import numpy as np
+import yaml
+
+from kc_ros.constraints import Constraints
+from kc_ros.errors import ModelError
+
+_TOP_KEYS = ('name', 'dimension', 'markers', 'fixed', 'points', 'links', 'bodies', 'angles',
+             'drivers', 'weights')
+_ANGLE_KEYS = ('vector', 'reference', 'axis')
+_POINT_KEYS = ('between', 'at', 'mean')
+
+
+@dataclass(frozen=True)
+class Model:
+    """
+    A validated multibody model (immutable).
+
+    Attributes
+    ----------
+    name : str
+    dimension : int
+        2 (planar, x-y) or 3.
+    marker_names, unmeasured_names, angle_names : tuple of str
+    point_names : tuple of str
+        Markers, then unmeasured points: the rows of every point output.
+    fixed_names : tuple of str
+    fixed : ndarray, shape (n_fixed, 3)
+        Ground points, metres (z = 0 in 2D).
+    coordinate_names : tuple of str
+        ``P.x, P.y[, P.z]`` for each point, then the angles.
+    pairs : ndarray of int, shape (n_dist, 2)
+        Distance constraints (links, then body pairs); indices past n_points
+        are fixed points.
+    lengths : ndarray, shape (n_dist,)
+        Their lengths, metres; NaN where still to be calibrated.
+    pair_sources : tuple of str
+        For each distance, the link or body it comes from ('link' or the body name).
+    driver_names : tuple of str
+    weights : ndarray, shape (n_coords,)
+        Diagonal of W for the measured coordinates (default 1.0).
+    point_rules : dict
+        Placement rules of unmeasured points: name -> ('between', a, b, at) or
+        ('mean', names).
+    constraints : Constraints
+    source : str
+        The file the model came from ('<dict>' otherwise).
+
+    """
+
+    name: str
+    dimension: int
+    marker_names: tuple
+    unmeasured_names: tuple
+    fixed_names: tuple
+    fixed: np.ndarray
+    angle_names: tuple
+    pairs: np.ndarray
+    lengths: np.ndarray
+    pair_sources: tuple
+    angle_points: tuple
+    driver_names: tuple
+    weights: np.ndarray
+    point_rules: dict
+    bodies: dict
+    source: str
+    constraints: Constraints = field(repr=False, compare=False)
+
+    @property
+    def point_names(self):
+        return self.marker_names + self.unmeasured_names
+
+    @property
+    def n_markers(self):
+        return len(self.marker_names)
+
+    @property
+    def n_points(self):
+        return len(self.point_names)
+
+    @property
+    def n_angles(self):
+        return len(self.angle_names)
+
+    @property
+    def n_coords(self):
+        return self.n_points * self.dimension + self.n_angles
+
+    @property
+    def coordinate_names(self):
+        axes = 'xyz'[:self.dimension]
+        return tuple(f'{p}.{c}' for p in self.point_names for c in axes) + self.angle_names
+
+    @property
+    def angle_index(self):
+        """Indices of the angle coordinates in q."""
+        return np.arange(self.n_points * self.dimension, self.n_coords)
+
+    @property
+    def driver_index(self):
+        """Indices of the driver angles in q."""
+        base = self.n_points * self.dimension
+        return np.array([base + self.angle_names.index(d) for d in self.driver_names], int)
+
+    @property
+    def needs_calibration(self):
+        """True while some distance is still open (NaN)."""
+        return bool(np.isnan(self.lengths).any())
+
+    @property
+    def length_scale(self):
+        """A characteristic length of the model, metres (for relative tolerances)."""
+        known = self.lengths[np.isfinite(self.lengths)]
+        return float(known.max()) if known.size else 1.0
+
+    def with_lengths(self, lengths):
+        """Return the model with the distance lengths replaced (e.g. after calibration)."""
+        lengths = np.array(lengths, float).reshape(self.lengths.shape)
+        if np.any(lengths[np.isfinite(lengths)] <= 0):
+            raise ModelError(f'{self.source}: calibrated lengths must be positive')
+        lengths.flags.writeable = False
+        return replace(self, lengths=lengths, constraints=self.constraints.with_lengths(lengths))
+
+
+def _err(source, key, problem):
+    return ModelError(f'{source}: {key}: {problem}')
+
+
+def _name_list(source, key, value, allow_empty=True):
+    if value is None and allow_empty:
+        return []
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise _err(source, key, f'must be a list of names, got {value!r}')
+    if not value and not allow_empty:
+        raise _err(source, key, 'must not be empty')
+    dup = sorted({v for v in value if value.count(v) > 1})
+    if dup:
+        raise _err(source, key, f'duplicate names {dup}')
+    return list(value)
+
+
+def _number(source, key, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _err(source, key, f'must be a finite number, got {value!r}')
+    return float(value)
+
+
+def _mapping(source, key, value):
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise _err(source, key, f'must be a mapping, got {type(value).__name__}')
+    return value
+
+
+def load_model(path_or_dict, source=None):
+    """
+    Load and validate a model file.
+
+    Parameters
+    ----------
+    path_or_dict : str, Path or dict
+        A YAML model file (DESIGN.md schema) or the equivalent dictionary.
+    source : str, optional
+        Name used in error messages when a dictionary is given.
+
+    Returns
+    -------
+    Model
+
+    Raises
+    ------
+    ModelError
+        With a message that names the file, the key and the problem.
+
+    """
+    if isinstance(path_or_dict, dict):
+        return model_from_dict(path_or_dict, source or '<dict>')
+    path = Path(path_or_dict)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ModelError(f'{path}: cannot read model file ({exc.strerror or exc})') from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ModelError(f'{path}: not valid YAML ({exc})') from None
+    return model_from_dict(data, str(path))
+
+
+def model_from_dict(data, source='<dict>'):
+    """Build a `Model` from the dictionary of a model file; see `load_model`."""
+    if not isinstance(data, dict):
+        raise ModelError(f'{source}: a model file must be a mapping at top level')
+    unknown = sorted(set(data) - set(_TOP_KEYS))
+    if unknown:
+        raise _err(source, unknown[0], f'unknown key (valid keys: {", ".join(_TOP_KEYS)})')
+    name = data.get('name', Path(source).stem)
+    if not isinstance(name, str) or not name:
+        raise _err(source, 'name', f'must be a non-empty string, got {name!r}')
+    dim = data.get('dimension')
+    if dim not in (2, 3) or isinstance(dim, bool):
+        raise _err(source, 'dimension', f'must be 2 or 3, got {dim!r}')
+
+    markers = _name_list(source, 'markers', data.get('markers'), allow_empty=False)
+    fixed_map = _mapping(source, 'fixed', data.get('fixed'))
+    fixed_names, fixed = [], []
+    for fname, pos in fixed_map.items():
+        key = f'fixed.{fname}'
+        if not isinstance(pos, (list, tuple)) or len(pos) != dim:
+            raise _err(source, key, f'must be a list of {dim} coordinates (dimension {dim}), '
+                                    f'got {pos!r}')
+        xyz = [_number(source, key, v) for v in pos] + [0.0] * (3 - dim)
+        fixed_names.append(str(fname))
+        fixed.append(xyz)
+    points_map = _mapping(source, 'points', data.get('points'))
+    unmeasured = [str(p) for p in points_map]
+    angles_map = _mapping(source, 'angles', data.get('angles'))
+    angle_names = [str(a) for a in angles_map]
+
+    everything = markers + fixed_names + unmeasured + angle_names
+    dup = sorted({v for v in everything if everything.count(v) > 1})
+    if dup:
+        raise _err(source, 'markers/fixed/points/angles',
+                   f'names must be unique across points and angles; repeated: {dup}')
+    coord_points = markers + unmeasured
+    index = {p: i for i, p in enumerate(coord_points)}
+    index.update({f: len(coord_points) + i for i, f in enumerate(fixed_names)})
+
+    def point(key, p):
+        if p not in index:
+            raise _err(source, key, f'unknown point {p!r} (known: {", ".join(index)})')
+        return index[p]
+
+    rules = {}
+    for pname, rule in points_map.items():
+        key = f'points.{pname}'
+        rule = _mapping(source, key, rule)
+        bad = sorted(set(rule) - set(_POINT_KEYS))
+        if bad:
+            raise _err(source, f'{key}.{bad[0]}', f'unknown key (valid: {", ".join(_POINT_KEYS)})')
+        if 'between' in rule:
+            ab = _name_list(source, f'{key}.between', rule['between'])
+            if len(ab) != 2:
+                raise _err(source, f'{key}.between', 'must name exactly two points')
+            for p in ab:
+                if p not in markers and p not in fixed_names:
+                    raise _err(source, f'{key}.between', f'{p!r} is not a marker or fixed point')
+            at = _number(source, f'{key}.at', rule.get('at', 0.5))
+            rules[pname] = ('between', ab[0], ab[1], at)
+        elif 'mean' in rule:
+            names = _name_list(source, f'{key}.mean', rule['mean'], allow_empty=False)
+            for p in names:
+                if p not in markers and p not in fixed_names:
+                    raise _err(source, f'{key}.mean', f'{p!r} is not a marker or fixed point')
+            rules[pname] = ('mean', tuple(names))
+        elif 'at' in rule:
+            raise _err(source, f'{key}.at', 'needs `between`')
+
+    pairs, lengths, sources = [], [], []
+    links = data.get('links') or []
+    if not isinstance(links, list):
+        raise _err(source, 'links', 'must be a list of [a, b, length]')
+    for k, link in enumerate(links):
+        key = f'links[{k}]'
+        if not isinstance(link, (list, tuple)) or len(link) not in (2, 3):
+            raise _err(source, key, f'must be [a, b, length] (length may be null), got {link!r}')
+        a, b = link[0], link[1]
+        ia, ib = point(key, a), point(key, b)
+        if ia == ib:
+            raise _err(source, key, f'links {a!r} to itself')
+        if ia >= len(coord_points) and ib >= len(coord_points):
+            raise _err(source, key, 'links two fixed points (a constant, not a constraint)')
+        length = link[2] if len(link) == 3 else None
+        if length is None:
+            length = math.nan
+        else:
+            length = _number(source, key, length)
+            if length <= 0:
+                raise _err(source, key, f'length must be positive, got {length}')
+        pairs.append((ia, ib))
+        lengths.append(length)
+        sources.append('link')
+    bodies = {}
+    for bname, members in _mapping(source, 'bodies', data.get('bodies')).items():
+        key = f'bodies.{bname}'
+        members = _name_list(source, key, members)
+        if len(members) < 2:
+            raise _err(source, key, 'a body needs at least two points')
+        idx = [point(key, p) for p in members]
+        bodies[str(bname)] = tuple(members)
+        for ia, ib in itertools.combinations(idx, 2):
+            if ia >= len(coord_points) and ib >= len(coord_points):
+                continue
+            pairs.append((ia, ib))
+            lengths.append(math.nan)
+            sources.append(str(bname))
+
+    angle_rows = []
+    n_cp = len(coord_points)
+    for aname, spec in angles_map.items():
+        key = f'angles.{aname}'
+        spec = _mapping(source, key, spec)
+        bad = sorted(set(spec) - set(_ANGLE_KEYS))
+        if bad:
+            raise _err(source, f'{key}.{bad[0]}', f'unknown key (valid: {", ".join(_ANGLE_KEYS)})')
+        row = []
+        for part in _ANGLE_KEYS:
+            sub = f'{key}.{part}'
+            value = spec.get(part)
+            if value is None:
+                if part == 'vector':
+                    raise _err(source, sub, 'is required: [from, to]')
+                if dim == 3:
+                    raise _err(source, sub, 'is required in 3D: [from, to]')
+                row += [-1, -2] if part == 'reference' else [-1, -3]
+                continue
+            if part == 'axis' and dim == 2:
+                raise _err(source, sub, 'is only for 3D models (planar angles are about z)')
+            ends = _name_list(source, sub, value)
+            if len(ends) != 2 or ends[0] == ends[1]:
+                raise _err(source, sub, f'must name two different points, got {value!r}')
+            i0, i1 = point(sub, ends[0]), point(sub, ends[1])
+            if part == 'vector' and i0 >= n_cp and i1 >= n_cp:
+                raise _err(source, sub, 'joins two fixed points: the angle would be constant')
+            row += [i0, i1]
+        angle_rows.append(row)
+
+    drivers = _name_list(source, 'drivers', data.get('drivers'))
+    for d in drivers:
+        if d not in angle_names:
+            raise _err(source, 'drivers', f'{d!r} is not an angle (angles: {angle_names})')
+
+    weights_map = _mapping(source, 'weights', data.get('weights'))
+    axes = dim
+    weights = np.ones(n_cp * dim + len(angle_names))
+    for wname, w in weights_map.items():
+        key = f'weights.{wname}'
+        w = _number(source, key, w)
+        if w < 0:
+            raise _err(source, key, f'must be >= 0, got {w}')
+        if wname in index and index[wname] < n_cp:
+            i = index[wname]
+            weights[i * axes:(i + 1) * axes] = w
+        elif wname in angle_names:
+            weights[n_cp * dim + angle_names.index(wname)] = w
+        else:
+            raise _err(source, key, 'not a marker, unmeasured point or angle of this model')
+    for pname in unmeasured:
+        i = index[pname]
+        weights[i * dim:(i + 1) * dim] = 0.0   # never measured: solved from the constraints
+
+    _check_determined(source, dim, coord_points, markers, pairs, angle_rows)
+
+    pairs_arr = np.array(pairs, int).reshape(-1, 2)
+    lengths_arr = np.array(lengths, float)
+    fixed_arr = np.array(fixed, float).reshape(-1, 3)
+    constraints = Constraints(dim, n_cp, fixed_arr, pairs_arr, lengths_arr,
+                              np.array(angle_rows, int).reshape(-1, 6))
+    for arr in (pairs_arr, lengths_arr, fixed_arr, weights):
+        arr.flags.writeable = False
+    return Model(name=name, dimension=dim, marker_names=tuple(markers),
+                 unmeasured_names=tuple(unmeasured), fixed_names=tuple(fixed_names),
+                 fixed=fixed_arr, angle_names=tuple(angle_names), pairs=pairs_arr,
+                 lengths=lengths_arr, pair_sources=tuple(sources),
+                 angle_points=tuple(tuple(r) for r in angle_rows),
+                 driver_names=tuple(drivers), weights=weights, point_rules=rules,
+                 bodies=bodies, source=source, constraints=constraints)
+
+
+def _check_determined(source, dim, coord_points, markers, pairs, angle_rows):
+    """Refuse unmeasured points that the distance constraints cannot pin down."""
+    n_cp = len(coord_points)
+    partners = {i: set() for i in range(len(markers), n_cp)}
+    for ia, ib in pairs:
+        if ia in partners:
+            partners[ia].add(ib)
+        if ib in partners:
+            partners[ib].add(ia)
+    for i, others in partners.items():
+        if len(others) < dim:
+            raise _err(source, f'points.{coord_points[i]}',
+                       f'is left free by the constraints: it is tied by distances to '
+                       f'{len(others)} point(s), a {dim}D point needs at least {dim} '
+                       f'(put it in bodies or links)')
+
+
+def calibrate(model, markers, min_fraction=0.5):
+    """
+    Fill the open lengths of a model from frames of marker data.
+
+    Each open distance is the median over frames of the measured distance,
+    ignoring frames where a point is missing; unmeasured points are placed by
+    their rule (``between``/``at`` or ``mean``) in each frame first.
+
+    Parameters
+    ----------
+    model : Model
+    markers : ndarray, shape (n_frames, n_markers, 3) or (n_frames, n_markers, dimension)
+        Metres, NaN = missing.
+    min_fraction : float
+        Minimum fraction of frames in which both ends of a distance must be seen.
+
+    Returns
+    -------
+    calibrated : Model
+    spread : ndarray, shape (n_dist,)
+        Standard deviation over frames of each distance (metres; 0 for known ones):
+        how rigid the body was in the calibration trial.
+
+    """
+    markers = np.asarray(markers, float)
+    if markers.ndim != 3 or markers.shape[1] != model.n_markers:
+        raise ModelError(f'{model.source}: calibration data must have shape '
+                         f'(n_frames, {model.n_markers}, 3), got {markers.shape}')
+    P = point_table(model, markers)
+    lengths = model.lengths.copy()
+    spread = np.zeros_like(lengths)
+    for k, (ia, ib) in enumerate(model.pairs):
+        d = np.linalg.norm(P[:, ia] - P[:, ib], axis=1)
+        ok = np.isfinite(d)
+        if np.isnan(model.lengths[k]):
+            names = model.point_names + model.fixed_names
+            if ok.mean() < min_fraction:
+                raise ModelError(
+                    f'{model.source}: cannot calibrate the distance {names[ia]}-{names[ib]}: '
+                    f'both points seen in {ok.sum()} of {len(d)} frames')
+            lengths[k] = float(np.median(d[ok]))
+        spread[k] = float(np.std(d[ok])) if ok.any() else math.nan
+    return model.with_lengths(lengths), spread
+
+
+def point_table(model, markers):
+    """
+    Positions of markers, unmeasured points (by rule) and fixed points per frame.
+
+    Returns an array of shape (n_frames, n_points + n_fixed, 3), NaN where unknown
+    (an unmeasured point without a rule, or with a missing marker in its rule).
+    """
+    markers = np.asarray(markers, float)
+    n_frames = markers.shape[0]
+    dim = model.dimension
+    P = np.full((n_frames, model.n_points + len(model.fixed_names), 3), np.nan)
+    P[:, :model.n_markers, :dim] = markers[:, :, :dim]
+    if dim == 2:
+        P[:, :model.n_markers, 2] = 0.0
+    P[:, model.n_points:] = model.fixed
+    names = {n: i for i, n in enumerate(model.point_names + model.fixed_names)}
+    for pname, rule in model.point_rules.items():
+        i = names[pname]
+        if rule[0] == 'between':
+            a, b, at = P[:, names[rule[1]]], P[:, names[rule[2]]], rule[3]
+            P[:, i] = a + at * (b - a)
+        else:
+            P[:, i] = np.mean([P[:, names[m]] for m in rule[1]], axis=0)
+    return P

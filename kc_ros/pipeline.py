@@ -1,0 +1,355 @@
+"""
+The per-stream pipeline: raw markers in, consistent kinematics out.
+
+For each frame: the raw generalized coordinates (marker coordinates and the
+angles computed from the raw markers, unwrapped) go through the causal
+Newmark smoother (`kc_ros.smoother`), then positions, velocities and
+accelerations are projected onto the constraint manifolds
+(`kc_ros.projector`). The step size is taken from the timestamps, so frames
+at uneven intervals and dropped frames are handled; a gap longer than
+``smoother.max_gap`` restarts the smoother (the projection keeps its warm
+start).
+
+Coordinates without a measurement in a frame (an occluded marker, an
+unmeasured point, an angle whose points are not all seen) get weight 0: the
+constraints fill them, the smoother is fed with their warm-start prediction
+and its state is then overwritten with the consistent values, so a marker that
+reappears continues smoothly.
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from kc_ros.errors import FrameError, ModelError
+from kc_ros.model import point_table
+from kc_ros.params import load_params
+from kc_ros.projector import angle_function, Projector
+from kc_ros.smoother import NewmarkSmoother
+
+# Per-point status in `Estimate.point_status`.
+MEASURED = 0        # a marker seen in this frame
+RECONSTRUCTED = 1   # a marker missing in this frame, filled by the constraints
+SOLVED = 2          # an unmeasured point (joint centre), solved from the constraints
+UNRECOVERABLE = 3   # missing and not determined by the constraints: outputs are NaN
+DOWNWEIGHTED = 4    # a marker whose weight was reduced as an outlier in this frame
+STATUS_NAMES = ('measured', 'reconstructed', 'solved', 'unrecoverable', 'downweighted')
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """
+    Consistent kinematics of one frame.
+
+    Attributes
+    ----------
+    t : float
+        Frame time, seconds.
+    q, qd, qdd : ndarray, shape (n_coords,)
+        Coordinates, velocities, accelerations in ``model.coordinate_names`` order
+        (metres, radians and their time derivatives).
+    points, point_velocities, point_accelerations : ndarray, shape (n_points, 3)
+        Markers then unmeasured points (z = 0 in 2D); NaN where unrecoverable.
+    residual : float
+        ||Phi(q)|| after projection.
+    velocity_residual, acceleration_residual : float
+        ||Phi_q qd|| and ||Phi_q qdd + Phidot_q qd||.
+    iterations : int
+        Position iterations of the projection.
+    converged : bool
+    point_status : ndarray of int8, shape (n_points,)
+        MEASURED, RECONSTRUCTED, SOLVED, UNRECOVERABLE or DOWNWEIGHTED.
+    restarted : bool
+        The smoother (re)started at this frame (first frame, or after a long gap).
+
+    """
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    points: np.ndarray
+    point_velocities: np.ndarray
+    point_accelerations: np.ndarray
+    residual: float
+    velocity_residual: float
+    acceleration_residual: float
+    iterations: int
+    converged: bool
+    point_status: np.ndarray
+    restarted: bool
+
+
+def _wrap(x):
+    return (x + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class Pipeline:
+    """
+    The state of one marker stream through smoother and projection.
+
+    Parameters
+    ----------
+    model : Model
+        Calibrated (no open lengths).
+    params : Params, optional
+        Defaults if omitted (`load_params`).
+
+    """
+
+    def __init__(self, model, params=None):
+        if model.needs_calibration:
+            raise ModelError(f'{model.source}: the model has open lengths (null links or '
+                             f'bodies); calibrate it first (kc_ros.model.calibrate or '
+                             f'kc_bag calibrate)')
+        self.model = model
+        self.params = params if params is not None else load_params()
+        p = self.params
+        self.smoother = NewmarkSmoother(model.n_coords, p['smoother.gamma'], p['smoother.beta'],
+                                        p['smoother.cutoff_hz'], p['smoother.damping'])
+        self.projector = Projector(model, p['method'], p['projection.penalty'],
+                                   p['projection.tolerance'], p['projection.max_iterations'])
+        self.max_gap = p['smoother.max_gap']
+        dim, n_pts = model.dimension, model.n_points
+        self._n_pc = n_pts * dim
+        self._angle_slice = slice(self._n_pc, model.n_coords)
+        self._marker_cols = model.n_markers * dim
+        self._cons = model.constraints
+        self._partners = self._point_partners()
+        self._angles = angle_function(model)
+        self.reset()
+
+    def reset(self):
+        """Forget the stream (the model and parameters stay)."""
+        self.smoother.reset()
+        self._t = None
+        self._q = None
+        self._qd = None
+        self._qdd = None
+        self._lam = None
+        self._angle_ref = None
+
+    def _point_partners(self):
+        partners = [set() for _ in range(self.model.n_points)]
+        for ia, ib in self.model.pairs:
+            if ia < self.model.n_points:
+                partners[ia].add(int(ib))
+            if ib < self.model.n_points:
+                partners[ib].add(int(ia))
+        return [sorted(p) for p in partners]
+
+    # -- one frame ----------------------------------------------------------------------
+    def check_frame(self, t, markers):
+        """Validate one frame; return (t, markers as (n_markers, 3) float) or raise FrameError."""
+        model = self.model
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise FrameError(f'time {t!r} is not a number') from None
+        if not math.isfinite(t):
+            raise FrameError(f'time {t!r} is not finite')
+        if self._t is not None and t <= self._t:
+            raise FrameError(f'stamp {t:.9f} s is not after the previous frame ({self._t:.9f} s)')
+        m = np.asarray(markers, float)
+        if m.ndim != 2 or m.shape[0] != model.n_markers or m.shape[1] not in (model.dimension, 3):
+            raise FrameError(f'markers must have shape ({model.n_markers}, 3), got {m.shape}')
+        return t, m
+
+    def step(self, t, markers, weights=None):
+        """
+        Process one frame.
+
+        Parameters
+        ----------
+        t : float
+            Capture time, seconds; must increase from frame to frame.
+        markers : ndarray, shape (n_markers, 3)
+            Metres, in model marker order; NaN (any component) = missing.
+        weights : ndarray, shape (n_markers,), optional
+            Per-marker weight factors for this frame (0 = ignore the marker).
+
+        Returns
+        -------
+        Estimate
+
+        Raises
+        ------
+        FrameError
+            If the frame cannot be used (the stream state is left unchanged).
+
+        """
+        t, m = self.check_frame(t, markers)
+        model, cons, dim = self.model, self._cons, self.model.dimension
+        X = m[:, :dim]
+        seen = np.isfinite(X).all(axis=1)
+        if weights is not None:
+            weights = np.asarray(weights, float).reshape(model.n_markers)
+            seen &= weights > 0
+        if not seen.any():
+            raise FrameError('all markers missing')
+        restart = self._t is None or (t - self._t) > self.max_gap
+        h = 0.0 if self._t is None else t - self._t
+
+        n = model.n_coords
+        q_star = np.full(n, np.nan)
+        measured = np.zeros(n, bool)
+        q_star[:self._marker_cols] = np.where(seen[:, None], X, np.nan).ravel()
+        measured[:self._marker_cols] = np.repeat(seen, dim)
+
+        # Warm start of what is not measured: the previous frame, advanced by h.
+        if self._q is None:
+            q_start = self._first_guess(q_star, seen)
+        elif restart:
+            q_start = self._q.copy()
+        else:
+            q_start = self._q + h * self._qd + (0.5 * h * h) * self._qdd
+
+        # Raw angles from the raw markers, unwrapped against the previous value.
+        if model.n_angles:
+            phi = self._angles(q_star)
+            ref = q_start[self._angle_slice] if self._angle_ref is None else self._angle_ref
+            ok = np.isfinite(phi)
+            raw = ref + _wrap(phi - ref)
+            q_star[self._angle_slice] = np.where(ok, raw, np.nan)
+            measured[self._angle_slice] = ok
+            self._angle_ref = np.where(ok, raw, q_start[self._angle_slice])
+
+        w = np.where(measured, model.weights, 0.0)
+        if weights is not None:
+            w[:self._marker_cols] *= np.repeat(np.clip(weights, 0.0, None), dim)
+            measured &= w > 0
+        q_in = np.where(measured, q_star, q_start)
+
+        if restart:
+            self.smoother.reset()
+            self._lam = None
+        v, a = self.smoother.step(h, q_in)
+        proj = self.projector.project(q_in if self.projector.method != 'raw' else
+                                      np.where(measured, q_in, np.nan),
+                                      v.copy(), a.copy(), w, q_start=q_in,
+                                      multipliers=self._lam)
+        q, qd, qdd = proj.q, proj.qd, proj.qdd
+        if self.projector.method == 'raw':
+            keep_q = np.where(measured, q, q_in)
+            self.smoother.set_state(~measured, keep_q, qd, qdd)
+            self._store(t, keep_q, np.where(measured, qd, 0.0), np.where(measured, qdd, 0.0),
+                        proj.multipliers)
+        else:
+            self.smoother.set_state(~measured, q, qd, qdd)
+            self._store(t, q, qd, qdd, proj.multipliers)
+        return self._estimate(t, q, qd, qdd, proj, seen, weights, restart)
+
+    def _store(self, t, q, qd, qdd, lam):
+        self._t = t
+        self._q, self._qd, self._qdd = q.copy(), qd.copy(), qdd.copy()
+        self._lam = lam
+
+    def _first_guess(self, q_star, seen):
+        """Start values for the first frame: rules for unmeasured points, else neighbours."""
+        model, dim = self.model, self.model.dimension
+        guess = q_star.copy()
+        P = point_table(model, np.where(np.isnan(q_star[:self._marker_cols]), np.nan,
+                                        q_star[:self._marker_cols]).reshape(1, -1, dim))[0]
+        known = np.isfinite(P).all(axis=1)
+        rng = np.random.default_rng(0)
+        for _ in range(3):     # neighbours of neighbours for chains of unknown points
+            for i in range(model.n_points):
+                if known[i]:
+                    continue
+                near = [j for j in self._partners[i] if known[j]]
+                if near:
+                    P[i] = P[near].mean(axis=0) + 1e-3 * model.length_scale * \
+                        rng.standard_normal(3) * (np.arange(3) < dim)
+                    known[i] = True
+        P[~known] = 0.0
+        guess[:self._n_pc] = P[:model.n_points, :dim].ravel()
+        if model.n_angles:
+            phi = self._cons.angle_values(self._cons.extended(guess))
+            guess[self._angle_slice] = np.nan_to_num(phi)
+        return guess
+
+    def _estimate(self, t, q, qd, qdd, proj, seen, weights, restart):
+        model, dim = self.model, self.model.dimension
+        n_pts = model.n_points
+        status = np.full(n_pts, SOLVED, np.int8)
+        status[:model.n_markers] = np.where(seen, MEASURED, RECONSTRUCTED)
+        if weights is not None:
+            down = (weights < 1.0) & seen
+            status[:model.n_markers][down] = DOWNWEIGHTED
+        free_pts = proj.free[:self._n_pc].reshape(n_pts, dim).any(axis=1)
+        status[free_pts] = UNRECOVERABLE
+
+        def pts(x):
+            P = np.zeros((n_pts, 3))
+            P[:, :dim] = x[:self._n_pc].reshape(n_pts, dim)
+            P[free_pts] = np.nan
+            return P
+
+        return Estimate(t, q, qd, qdd, pts(q), pts(qd), pts(qdd), proj.residual,
+                        proj.velocity_residual, proj.acceleration_residual, proj.iterations,
+                        proj.converged, status, restart)
+
+    # -- a whole trial ------------------------------------------------------------------
+    def run(self, t, markers, weights=None):
+        """
+        Process a whole trial with the same loop as `step` (the state is reset first).
+
+        Parameters
+        ----------
+        t : ndarray, shape (n_frames,)
+        markers : ndarray, shape (n_frames, n_markers, 3)
+        weights : ndarray, shape (n_frames, n_markers), optional
+
+        Returns
+        -------
+        Trajectory
+
+        """
+        self.reset()
+        estimates, dropped = [], []
+        for k in range(len(t)):
+            try:
+                estimates.append(self.step(t[k], markers[k],
+                                           None if weights is None else weights[k]))
+            except FrameError as exc:
+                dropped.append((k, str(exc)))
+        return Trajectory.from_estimates(estimates, dropped)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """
+    Stacked estimates of a trial (see `Estimate` for the fields).
+
+    Attributes
+    ----------
+    dropped : list of (int, str)
+        Input frame index and reason of every frame that was dropped.
+
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    points: np.ndarray
+    point_velocities: np.ndarray
+    point_accelerations: np.ndarray
+    residual: np.ndarray
+    velocity_residual: np.ndarray
+    acceleration_residual: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    point_status: np.ndarray
+    restarted: np.ndarray
+    dropped: list
+
+    @classmethod
+    def from_estimates(cls, estimates, dropped=()):
+        """Stack a list of `Estimate`."""
+        names = [f for f in cls.__dataclass_fields__ if f != 'dropped']
+        if not estimates:
+            raise FrameError('no usable frame in the trial')
+        return cls(**{f: np.array([getattr(e, f) for e in estimates]) for f in names},
+                   dropped=list(dropped))
