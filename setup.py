@@ -23,6 +23,7 @@ setup(
         'pyyaml>=6.0',
         'mcap>=1.1',
         'ezc3d>=1.5',
+        'numba>=0.59',
         'matplotlib>=3.7',
         'ros-jazzy-rclpy[fastrtps]',
         'ros-jazzy-common-interfaces',

@@ -264,13 +264,19 @@ def _chol_solve(L, b, x):
 
 
 @njit(cache=True)
-def _refined(L, J, b, c, alpha, refinements, x):
-    """min (x - x*)^T W (x - x*) s.t. J x + c = 0 (b = W x*), multiplier-refined."""
+def _refined(L, J, b, c, eps, alpha, refinements, x):
+    """
+    min (x - x*)^T W (x - x*) s.t. J x + c = 0 (b = W x*), multiplier-refined.
+
+    The eps pull of weight-0 entries is towards the previous iterate (proximal), so it
+    fades as the iteration converges.
+    """
     m = J.shape[0]
     sigma = np.zeros(m)
     rhs = np.empty(b.size)
+    x[:] = 0.0
     for _ in range(refinements + 1):
-        rhs[:] = b - J.T @ (alpha * c + sigma)
+        rhs[:] = b + eps * x - J.T @ (alpha * c + sigma)
         _chol_solve(L, rhs, x)
         sigma += alpha * (J @ x + c)
 
@@ -285,15 +291,17 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
     target = np.empty(n)
     wv = np.empty(n)
     wa = np.empty(n)
+    eps = np.zeros(n)
     for i in range(n):
         if w[i] <= 0.0:
             w_eff[i] = eps_weight
-            target[i] = q_start[i]
+            eps[i] = eps_weight
+            target[i] = 0.0
             wv[i] = 0.0
             wa[i] = 0.0
         else:
             w_eff[i] = w[i]
-            target[i] = q_star[i]
+            target[i] = w[i] * q_star[i]
             wv[i] = w[i] * qd_star[i]
             wa[i] = w[i] * qdd_star[i]
     q = q_start.copy()
@@ -309,7 +317,8 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
     for it in range(max_iterations):
         iterations = it + 1
         _normal_matrix(J, w_eff, alpha, M)
-        rhs = -w_eff * (q - target) - J.T @ (alpha * phi + lam)      # eq. (10)
+        # eq. (10); weight-0 coordinates feel eps only in the matrix (a damping, no bias)
+        rhs = target - (w_eff - eps) * q - J.T @ (alpha * phi + lam)
         _cholesky(M, L)
         _chol_solve(L, rhs, dq)
         lam += alpha * (phi + J @ dq)                     # lambda += alpha Phi, linearised
@@ -321,11 +330,11 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
     _normal_matrix(J, w_eff, alpha, M)
     _cholesky(M, L)
     qd = np.empty(n)
-    _refined(L, J, wv, np.zeros(m), alpha, refinements, qd)           # eq. (11)
+    _refined(L, J, wv, np.zeros(m), eps, alpha, refinements, qd)           # eq. (11)
     conv = np.empty(m)
     convective(q, qd, dim, n_pts, pairs, angp, const, conv)
     qdd = np.empty(n)
-    _refined(L, J, wa, conv, alpha, refinements, qdd)                  # eq. (12)
+    _refined(L, J, wa, conv, eps, alpha, refinements, qdd)                  # eq. (12)
     res = math.sqrt(np.sum(phi * phi))
     v = J @ qd
     vres = math.sqrt(np.sum(v * v))

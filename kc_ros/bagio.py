@@ -118,7 +118,7 @@ def message_definition(msg_type):
         path = _interface_file(name, '.msg')
         if path is None:
             raise LookupError(f'no .msg definition installed for {name}')
-        text = path.read_text()
+        text = path.read_bytes().decode()  # verbatim, as rosbag2 reads it
         pkg = type_name(name).split('/')[0]
         deps = {d if '/' in d else f'{pkg}/{d}' for d in _FIELD_TYPE.findall(text)
                 if d not in _PRIMITIVES}

@@ -35,6 +35,7 @@ class CloudFormatError(FrameError):
 
     Reasons: ``'point_count'``, ``'fields'``, ``'datatype'``, ``'endianness'``,
     ``'layout'`` (point_step or row_step too small for the fields), ``'truncated'``.
+
     """
 
     def __init__(self, reason, message):

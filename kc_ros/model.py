@@ -20,7 +20,7 @@ from kc_ros.constraints import Constraints
 from kc_ros.errors import ModelError
 
 _TOP_KEYS = ('name', 'dimension', 'markers', 'fixed', 'points', 'links', 'bodies', 'angles',
-             'drivers', 'weights')
+             'drivers', 'weights', 'calibration')
 _ANGLE_KEYS = ('vector', 'reference', 'axis')
 _POINT_KEYS = ('between', 'at', 'mean')
 
@@ -366,6 +366,7 @@ def model_from_dict(data, source='<dict>'):
 
     _check_determined(source, dim, coord_points, markers, pairs, angle_rows)
 
+    _apply_calibration(source, data.get('calibration'), index, pairs, lengths)
     pairs_arr = np.array(pairs, int).reshape(-1, 2)
     lengths_arr = np.array(lengths, float)
     fixed_arr = np.array(fixed, float).reshape(-1, 3)
@@ -380,6 +381,91 @@ def model_from_dict(data, source='<dict>'):
                  angle_points=tuple(tuple(r) for r in angle_rows),
                  driver_names=tuple(drivers), weights=weights, point_rules=rules,
                  bodies=bodies, source=source, constraints=constraints)
+
+
+def _apply_calibration(source, calib, index, pairs, lengths):
+    """Fill open distances from the ``calibration: {distances: [[a, b, L], ...]}`` section."""
+    calib = _mapping(source, 'calibration', calib)
+    bad = sorted(set(calib) - {'distances', 'spread'})
+    if bad:
+        raise _err(source, f'calibration.{bad[0]}', 'unknown key (valid: distances, spread)')
+    where = {}
+    for k, (ia, ib) in enumerate(pairs):
+        where.setdefault(frozenset((ia, ib)), []).append(k)
+    for n, entry in enumerate(calib.get('distances') or []):
+        key = f'calibration.distances[{n}]'
+        if not isinstance(entry, (list, tuple)) or len(entry) != 3:
+            raise _err(source, key, f'must be [a, b, length], got {entry!r}')
+        for p in entry[:2]:
+            if p not in index:
+                raise _err(source, key, f'unknown point {p!r}')
+        length = _number(source, key, entry[2])
+        if length <= 0:
+            raise _err(source, key, f'length must be positive, got {length}')
+        ks = where.get(frozenset((index[entry[0]], index[entry[1]])))
+        if not ks:
+            raise _err(source, key, f'{entry[0]}-{entry[1]} is not a link or body pair')
+        for k in ks:
+            if math.isnan(lengths[k]):
+                lengths[k] = length
+
+
+def save_model(model, path, spread=None):
+    """
+    Write a model file, with its calibrated distances in a ``calibration`` section.
+
+    Links are written with their (possibly calibrated) lengths, body distances in the
+    section, with `spread` (the SD of each distance over the calibration trial) if given.
+    """
+    data = dict(model_dict(model))
+    names = model.point_names + model.fixed_names
+    dist = [[names[a], names[b], float(L)] for (a, b), L, src
+            in zip(model.pairs, model.lengths, model.pair_sources)
+            if src != 'link' and np.isfinite(L)]
+    data['calibration'] = {'distances': dist}
+    if spread is not None:
+        data['calibration']['spread'] = [float(x) for x in spread]
+    Path(path).write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+
+
+def model_dict(model):
+    """The dictionary of a model file describing `model` (without calibration)."""
+    dim = model.dimension
+    names = model.point_names + model.fixed_names
+    angles = {}
+    for aname, row in zip(model.angle_names, model.angle_points):
+        spec = {'vector': [names[row[0]], names[row[1]]]}
+        if row[2] >= 0:
+            spec['reference'] = [names[row[2]], names[row[3]]]
+        if row[4] >= 0:
+            spec['axis'] = [names[row[4]], names[row[5]]]
+        angles[aname] = spec
+    links = [[names[a], names[b], None if not np.isfinite(L) else float(L)]
+             for (a, b), L, src in zip(model.pairs, model.lengths, model.pair_sources)
+             if src == 'link']
+    points = {}
+    for p in model.unmeasured_names:
+        rule = model.point_rules.get(p)
+        if rule is None:
+            points[p] = None
+        elif rule[0] == 'between':
+            points[p] = {'between': [rule[1], rule[2]], 'at': rule[3]}
+        else:
+            points[p] = {'mean': list(rule[1])}
+    weights = {}
+    for i, p in enumerate(model.marker_names):
+        if model.weights[i * dim] != 1.0:
+            weights[p] = float(model.weights[i * dim])
+    base = model.n_points * dim
+    for j, a in enumerate(model.angle_names):
+        if model.weights[base + j] != 1.0:
+            weights[a] = float(model.weights[base + j])
+    return {'name': model.name, 'dimension': dim, 'markers': list(model.marker_names),
+            'fixed': {f: [float(x) for x in model.fixed[i, :dim]]
+                      for i, f in enumerate(model.fixed_names)},
+            'points': points, 'links': links,
+            'bodies': {b: list(m) for b, m in model.bodies.items()},
+            'angles': angles, 'drivers': list(model.driver_names), 'weights': weights}
 
 
 def _check_determined(source, dim, coord_points, markers, pairs, angle_rows):

@@ -37,7 +37,7 @@ SPEC = {
     'projection.penalty': (1.0e6, 'penalty factor alpha of eqs. (10)-(12), > 0'),
     'projection.tolerance': (1.0e-10, 'relative convergence tolerance (times the model length '
                                       'for |dq|, its square for |Phi|), > 0'),
-    'projection.max_iterations': (20, 'position iterations per frame, >= 1'),
+    'projection.max_iterations': (50, 'position iterations per frame, >= 1'),
     'qos_depth': (10, 'queue depth of the subscription and the publishers, >= 1'),
     'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
 }

@@ -10,6 +10,11 @@ at uneven intervals and dropped frames are handled; a gap longer than
 ``smoother.max_gap`` restarts the smoother (the projection keeps its warm
 start).
 
+The projection is warm-started with the previous frame's consistent values
+for the coordinates that are not measured; its multipliers start from zero
+in every frame (carrying them over made 3D models with unmeasured joint
+centres drift away from convergence when a frame ended unconverged).
+
 Coordinates without a measurement in a frame (an occluded marker, an
 unmeasured point, an angle whose points are not all seen) get weight 0: the
 constraints fill them, the smoother is fed with their warm-start prediction
@@ -17,7 +22,7 @@ and its state is then overwritten with the consistent values, so a marker that
 reappears continues smoothly.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 
 import numpy as np
@@ -227,9 +232,13 @@ class Pipeline:
         v, a = self.smoother.step(h, q_in)
         proj = self.projector.project(q_in if self.projector.method != 'raw' else
                                       np.where(measured, q_in, np.nan),
-                                      v.copy(), a.copy(), w, q_start=q_in,
-                                      multipliers=self._lam)
+                                      v.copy(), a.copy(), w, q_start=q_in)
         q, qd, qdd = proj.q, proj.qd, proj.qdd
+        if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(qdd).all()):
+            # The projection broke down (e.g. a start far from any assembly): report it
+            # and carry the unprojected frame, so that the next frame starts sanely.
+            q, qd, qdd = q_in.copy(), v.copy(), a.copy()
+            proj = replace(proj, q=q, qd=qd, qdd=qdd, converged=False, free=~measured)
         if self.projector.method == 'raw':
             keep_q = np.where(measured, q, q_in)
             self.smoother.set_state(~measured, keep_q, qd, qdd)
@@ -259,7 +268,8 @@ class Pipeline:
                     continue
                 near = [j for j in self._partners[i] if known[j]]
                 if near:
-                    P[i] = P[near].mean(axis=0) + 1e-3 * model.length_scale * \
+                    # Off the line of its neighbours, where distance Jacobians are singular.
+                    P[i] = P[near].mean(axis=0) + 0.1 * model.length_scale * \
                         rng.standard_normal(3) * (np.arange(3) < dim)
                     known[i] = True
         P[~known] = 0.0

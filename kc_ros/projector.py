@@ -23,9 +23,11 @@ Newton-Raphson from the raw positions, then the velocity and acceleration
 equations are solved with the drivers' derivatives.
 
 A coordinate of weight 0 (an occluded marker, an unmeasured point, an angle
-without a raw value) is set by the constraints alone. Where they do not
-determine it, a tiny pull towards its start value keeps the system solvable
-and the coordinate is reported as unrecoverable.
+without a raw value) is set by the constraints alone. Its diagonal of the
+matrix gets a small damping eps (not of the right-hand side, so it biases
+nothing at convergence; in the linear solves it pulls towards the previous
+iterate), which keeps the system solvable where the constraints do not
+determine the coordinate; such a coordinate is reported as unrecoverable.
 """
 
 from dataclasses import dataclass
@@ -34,7 +36,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 METHODS = ('kcp', 'kc', 'raw')
-_EPS_WEIGHT = 1e-9     # pull of weight-0 coordinates towards their start value
+_EPS_WEIGHT = 1e-3     # damping of weight-0 coordinates (in the matrix only: no bias)
 _NULL_TOL = 1e-8       # relative singular value below which a direction is free
 
 
@@ -151,7 +153,9 @@ class Projector:
         zero = w <= 0.0
         w_eff = np.where(zero, _EPS_WEIGHT, w)
         q = np.array(q_star if q_start is None else q_start, float)
-        target = np.where(zero, q, q_star)
+        w_meas = np.where(zero, 0.0, w)
+        target = w_meas * np.where(zero, 0.0, q_star)
+        eps = np.where(zero, _EPS_WEIGHT, 0.0)
         lam = np.zeros(cons.n_constraints) if lam is None else np.array(lam, float)
         converged = False
         iterations = 0
@@ -160,7 +164,7 @@ class Projector:
             M = J.T @ J
             M *= alpha
             M.flat[::M.shape[0] + 1] += w_eff
-            rhs = -w_eff * (q - target) - J.T @ (alpha * phi + lam)       # eq. (10)
+            rhs = target - w_meas * q - J.T @ (alpha * phi + lam)         # eq. (10)
             dq = np.linalg.solve(M, rhs)
             lam += alpha * (phi + J @ dq)                   # lambda += alpha Phi, linearised
             q += dq
@@ -178,10 +182,10 @@ class Projector:
         except np.linalg.LinAlgError:
             L = None
         wv = np.where(zero, 0.0, w) * np.nan_to_num(qd_star)
-        qd = self._refined_solve(L, M, J, wv, np.zeros(cons.n_constraints))       # eq. (11)
+        qd = self._refined_solve(L, M, J, wv, np.zeros(cons.n_constraints), eps)       # eq. (11)
         conv = cons.convective(q, qd)
         wa = np.where(zero, 0.0, w) * np.nan_to_num(qdd_star)
-        qdd = self._refined_solve(L, M, J, wa, conv)                               # eq. (12)
+        qdd = self._refined_solve(L, M, J, wa, conv, eps)                               # eq. (12)
         free = self._free(J, zero)
         return Projection(q, qd, qdd, lam, float(np.linalg.norm(phi)),
                           float(np.linalg.norm(J @ qd)),
@@ -205,13 +209,13 @@ class Projector:
         conv = conv and bool(np.isfinite(q).all())
         return Projection(q, qd, qdd, lam, res, vres, ares, it, conv, self._free(J, w <= 0))
 
-    def _refined_solve(self, L, M, J, b, c):
+    def _refined_solve(self, L, M, J, b, c, eps):
         """Solve min (x - x*)^T W (x - x*) s.t. J x + c = 0, with b = W x*."""
         alpha = self.alpha
         sigma = np.zeros(J.shape[0])
-        x = None
+        x = np.zeros(J.shape[1])
         for _ in range(self.refinements + 1):
-            rhs = b - J.T @ (alpha * c + sigma)
+            rhs = b + eps * x - J.T @ (alpha * c + sigma)
             x = _chol_solve(L, M, rhs)
             sigma += alpha * (J @ x + c)
         return x

@@ -15,9 +15,15 @@ so (gamma, beta) is a pole pair: `newmark_from_cutoff` maps a cut-off
 frequency and damping ratio to it in closed form, and `cutoff_from_newmark`
 maps back.
 
-Initial state (not given in the paper): at the first sample v = a = 0; at the
-second, v = (q1 - q0) / h and a = 0 (a backward difference); the recursion
-runs from the third sample on. Positions pass through unsmoothed.
+Initial state (not given in the paper), from a finite difference of the
+samples seen so far, so that the start stays causal: at the first sample
+v = a = 0 (nothing is known yet); at the second, v = (q1 - q0) / h1 and
+a = 0; the recursion runs from the third sample on. The first `WARMUP` (2)
+samples are thus not filter outputs; the benchmark scores the frames after
+them. (A second difference at the third sample would be exact on clean data
+but turns 0.1 m of Gaussian noise into a 2400 m/s^2 start that the
+underdamped (3.5, 40) filter takes a second to forget.) Positions pass
+through unsmoothed.
 """
 
 import math
@@ -25,6 +31,8 @@ import math
 import numpy as np
 
 from kc_ros.errors import ParamError
+
+WARMUP = 2   # samples before the first output of the recursion
 
 
 def check_newmark(gamma, beta, where='smoother'):

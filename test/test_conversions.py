@@ -34,6 +34,7 @@ def raw_cloud(arrays, layout, point_step, width, height=1, row_step=None, bigend
 
     ``layout`` lists (name, offset, datatype); ``arrays`` maps name -> values
     (height * width,).
+
     """
     row_step = width * point_step if row_step is None else row_step
     data = bytearray(row_step * height)

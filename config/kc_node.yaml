@@ -1,0 +1,26 @@
+# Parameters of kc_node (and of `kc_bag process --params`): DESIGN.md, Parameters.
+# Run: kc_node --ros-args --params-file config/kc_node.yaml [-p smoother.gamma:=2.0]
+# Floats must be written with a decimal point (40.0, not 40): ROS parameters are typed.
+kc_node:
+  ros__parameters:
+    # Model file; a relative path resolves against this file's folder, then the
+    # package config folder (share/kc_ros/config). Changing it at runtime reloads the model.
+    model: fourbar.yaml
+    # kcp: the paper, all coordinates projected (penalty augmented Lagrangian)
+    # kc:  Silva-Ambrosio baseline, drivers held, Newton-Raphson for the rest
+    # raw: no projection (smoother only)
+    method: kcp
+    smoother:
+      gamma: 3.5                # Newmark gamma (eq. 6), dimensionless, >= 1/2; used when cutoff_hz is 0
+      beta: 40.0                # Newmark beta (eq. 5), dimensionless, >= (1/2 + gamma)^2 / 4
+      cutoff_hz: 0.0            # Hz; > 0 derives gamma and beta from this cut-off and `damping`
+      damping: 0.707            # damping ratio of the cut-off pole pair, dimensionless, in (0, 1]
+      max_gap: 0.2              # s; a gap between frames longer than this restarts the smoother
+    projection:
+      penalty: 1.0e+6           # penalty factor alpha of eqs. (10)-(12), dimensionless, > 0
+      tolerance: 1.0e-10        # relative convergence tolerance (times the model length for |dq|,
+                                # its square for |Phi|), dimensionless, > 0
+      max_iterations: 20        # position iterations per frame, >= 1
+    qos_depth: 10               # messages; queue depth of the subscription and publishers, >= 1
+                                # (read-only: fixed when the node starts)
+    diagnostics_period: 1.0     # s between /diagnostics messages, > 0

@@ -1,0 +1,23 @@
+# Sourced by the other scripts: create (once) and activate the project's virtual environment.
+set -eu
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+VENV=${KC_VENV:-$ROOT/.venv}
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "== creating $VENV"
+  "$PY" -m venv "$VENV"
+fi
+if [ ! -f "$VENV/.kc_ros_installed" ] || [ "$ROOT/setup.py" -nt "$VENV/.kc_ros_installed" ]; then
+  echo "== installing kc_ros and its dependencies into $VENV"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e "$ROOT[test]" 2>&1 \
+    | grep -v -e "^WARNING: Location" -e "is ignored: it is neither a file nor a directory" || true
+  "$VENV/bin/python" -c "import kc_ros, rclpy, numba" 
+  touch "$VENV/.kc_ros_installed"
+fi
+export PATH="$VENV/bin:$PATH"
+# rclpy and ament_index need these outside a sourced ROS workspace.
+export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:-$VENV}"
+export ROS_LOG_DIR="${ROS_LOG_DIR:-${TMPDIR:-/tmp}/kc_ros_logs}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+cd "$ROOT"
