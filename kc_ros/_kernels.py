@@ -218,33 +218,59 @@ def convective(q, qd, dim, n_pts, pairs, angp, const, out):
 
 @njit(cache=True)
 def _normal_matrix(J, w_eff, alpha, M):
+    """M = W + alpha J^T J, accumulated row by row over the nonzeros of J (J is sparse)."""
     m, n = J.shape
-    M[:, :] = alpha * (J.T @ J)
+    M[:, :] = 0.0
+    idx = np.empty(n, np.int64)
+    for r in range(m):
+        nnz = 0
+        for j in range(n):
+            if J[r, j] != 0.0:
+                idx[nnz] = j
+                nnz += 1
+        for a in range(nnz):
+            ja = idx[a]
+            ga = alpha * J[r, ja]
+            for b in range(a + 1):
+                jb = idx[b]
+                M[ja, jb] += ga * J[r, jb]
     for i in range(n):
         M[i, i] += w_eff[i]
+        for j in range(i):
+            M[j, i] = M[i, j]
 
 
 @njit(cache=True)
 def _cholesky(M, L):
-    """Lower Cholesky factor of the SPD matrix M into L (LAPACK for large matrices)."""
+    """
+    Lower Cholesky factor of the SPD matrix M into L, within the envelope of M.
+
+    Row i of L is zero left of the first nonzero of row i of M, so only the envelope is
+    computed: the models' matrices are block-sparse (bodies couple only their own points).
+    """
     n = M.shape[0]
-    if n > 40:
-        L[:, :] = np.linalg.cholesky(M)
-        return
+    first = np.empty(n, np.int64)
+    for i in range(n):
+        f = i
+        for j in range(i):
+            if M[i, j] != 0.0:
+                f = j
+                break
+        first[i] = f
     L[:, :] = 0.0
-    for j in range(n):
-        s = M[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if s <= 0.0:
-            raise np.linalg.LinAlgError('matrix not positive definite')
-        d = math.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
+    for i in range(n):
+        fi = first[i]
+        for j in range(fi, i + 1):
+            k0 = max(fi, first[j])
             s = M[i, j]
-            for k in range(j):
+            for k in range(k0, j):
                 s -= L[i, k] * L[j, k]
-            L[i, j] = s / d
+            if j < i:
+                L[i, j] = s / L[j, j]
+            else:
+                if s <= 0.0:
+                    raise np.linalg.LinAlgError('matrix not positive definite')
+                L[i, i] = math.sqrt(s)
 
 
 @njit(cache=True)
@@ -321,9 +347,9 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
         rhs = target - (w_eff - eps) * q - J.T @ (alpha * phi + lam)
         _cholesky(M, L)
         _chol_solve(L, rhs, dq)
-        lam += alpha * (phi + J @ dq)                     # lambda += alpha Phi, linearised
         q += dq
         evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
+        lam += alpha * phi                                # lambda += alpha Phi
         if np.max(np.abs(dq)) <= dq_tol and np.max(np.abs(phi)) <= phi_tol:
             converged = True
             break

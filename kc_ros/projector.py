@@ -5,14 +5,13 @@ KCP (seed paper, eqs. 9-12): minimise (1/2)(q - q*)^T W (q - q*) subject to
 Phi(q) = 0 by the augmented Lagrangian iteration
 
     [W + alpha Phi_q^T Phi_q] dq = -W (q - q*) - Phi_q^T (alpha Phi + lambda)    eq. (10)
-    lambda <- lambda + alpha (Phi + Phi_q dq)
+    lambda <- lambda + alpha Phi(q + dq)
 
 (eq. (10) as printed omits lambda, which leaves Phi ~ |q - q*| / alpha; the
-multiplier update drives Phi to round-off at any alpha). The update uses the
-linearised constraint value after the step, Phi + Phi_q dq, which is the
-multiplier the penalty solve implies; updating with Phi at the new point
-instead counts the step's second-order error twice and takes more
-iterations. At a fixed point (dq = 0) both give Phi = 0. Velocities and
+multiplier update drives Phi to round-off at any alpha). Updating instead
+with the linearised value Phi + Phi_q dq was tried: one iteration fewer on
+the four-bar, but three times as many on 3D bodies with unmeasured joint
+centres. Velocities and
 accelerations use the same matrix (eqs. 11-12), each refined by the same
 multiplier update so that Phi_q qdot = 0 and Phi_q qddot + Phidot_q qdot = 0
 hold to round-off too.
@@ -166,9 +165,9 @@ class Projector:
             M.flat[::M.shape[0] + 1] += w_eff
             rhs = target - w_meas * q - J.T @ (alpha * phi + lam)         # eq. (10)
             dq = np.linalg.solve(M, rhs)
-            lam += alpha * (phi + J @ dq)                   # lambda += alpha Phi, linearised
             q += dq
             phi, J = cons.evaluate(q)
+            lam += alpha * phi                                              # lambda += alpha Phi
             if (np.abs(dq).max() <= self.dq_tol and np.abs(phi).max() <= self.phi_tol):
                 converged = True
                 break
