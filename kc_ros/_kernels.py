@@ -290,21 +290,81 @@ def _chol_solve(L, b, x):
 
 
 @njit(cache=True)
-def _refined(L, J, b, c, eps, alpha, refinements, x):
+def _refined(L, J, w, x_star, c, alpha, refinements, x):
     """
-    min (x - x*)^T W (x - x*) s.t. J x + c = 0 (b = W x*), multiplier-refined.
+    min (x - x*)^T W (x - x*) s.t. J x + c = 0, in correction form.
 
-    The eps pull of weight-0 entries is towards the previous iterate (proximal), so it
-    fades as the iteration converges.
+    Each pass is the exact Newton step of the augmented Lagrangian,
+    x -= M^-1 [W (x - x*) + J^T (sigma + alpha (J x + c))], then sigma += alpha (J x + c);
+    starting at x = x*, a consistent x* comes back unchanged to the last bit, and the
+    round-off does not grow with alpha as solving M x = W x* for x itself does.
     """
     m = J.shape[0]
     sigma = np.zeros(m)
-    rhs = np.empty(b.size)
-    x[:] = 0.0
+    dx = np.empty(x.size)
+    x[:] = x_star
     for _ in range(refinements + 1):
-        rhs[:] = b + eps * x - J.T @ (alpha * c + sigma)
-        _chol_solve(L, rhs, x)
+        g = w * (x - x_star) + J.T @ (sigma + alpha * (J @ x + c))
+        _chol_solve(L, g, dx)
+        x -= dx
         sigma += alpha * (J @ x + c)
+
+
+@njit(cache=True)
+def _mask_rows(phi, J, nd, dep):
+    """Drop the equations of dependent angles (solved afterwards from the points)."""
+    for j in range(dep.size):
+        if dep[j]:
+            phi[nd + j] = 0.0
+            J[nd + j, :] = 0.0
+
+
+@njit(cache=True)
+def _mask_rows_phi(phi, nd, dep):
+    for j in range(dep.size):
+        if dep[j]:
+            phi[nd + j] = 0.0
+
+
+@njit(cache=True)
+def _merit(q, q_star, w_meas, phi, lam, alpha):
+    """The augmented Lagrangian: (1/2)|q - q*|_W^2 + lambda.Phi + (alpha/2)|Phi|^2."""
+    f = 0.0
+    for i in range(q.size):
+        if w_meas[i] > 0.0:
+            f += 0.5 * w_meas[i] * (q[i] - q_star[i]) ** 2
+    for k in range(phi.size):
+        f += phi[k] * (lam[k] + 0.5 * alpha * phi[k])
+    return f
+
+
+@njit(cache=True)
+def _set_dependent(q, dim, n_pts, angp, const, dep, phi_buf):
+    """theta = phi(points), unwrapped next to the current theta, for the dependent angles."""
+    na = dep.size
+    n = q.size
+    angle_values(q, dim, n_pts, angp, const, phi_buf)
+    for j in range(na):
+        if dep[j]:
+            th = q[n - na + j]
+            d = phi_buf[j] - th
+            d = (d + math.pi) % (2.0 * math.pi) - math.pi
+            q[n - na + j] = th + d
+
+
+@njit(cache=True)
+def _dependent_rates(J, x, c, nd, dep, n):
+    """theta' from the dependent angles' own equations: g_theta theta' = -(g_p . p' + c)."""
+    na = dep.size
+    for j in range(na):
+        if dep[j]:
+            row = nd + j
+            col = n - na + j
+            s = c[row]
+            for i in range(n):
+                if i != col:
+                    s += J[row, i] * x[i]
+            x[col] = -s / J[row, col]
 
 
 @njit(cache=True)
@@ -312,61 +372,100 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
         refinements, eps_weight, dim, n_pts, pairs, L2, angp, const):
     """One KCP frame; see `kc_ros.projector` for the equations."""
     n = q_star.size
-    m = pairs.shape[0] + angp.shape[0]
+    nd = pairs.shape[0]
+    na = angp.shape[0]
+    m = nd + na
     w_eff = np.empty(n)
+    w_meas = np.empty(n)
     target = np.empty(n)
-    wv = np.empty(n)
-    wa = np.empty(n)
-    eps = np.zeros(n)
+    xv = np.empty(n)
+    xa = np.empty(n)
     for i in range(n):
         if w[i] <= 0.0:
             w_eff[i] = eps_weight
-            eps[i] = eps_weight
+            w_meas[i] = 0.0
             target[i] = 0.0
-            wv[i] = 0.0
-            wa[i] = 0.0
+            xv[i] = 0.0
+            xa[i] = 0.0
         else:
             w_eff[i] = w[i]
+            w_meas[i] = w[i]
             target[i] = w[i] * q_star[i]
-            wv[i] = w[i] * qd_star[i]
-            wa[i] = w[i] * qdd_star[i]
+            xv[i] = qd_star[i]
+            xa[i] = qdd_star[i]
+    dep = np.zeros(na, np.bool_)
+    for j in range(na):
+        dep[j] = w[n - na + j] <= 0.0
     q = q_start.copy()
     lam = lam.copy()
-    phi = np.empty(m)
-    J = np.empty((m, n))
+    phi = np.zeros(m)
+    ang = np.empty(na)
+    J = np.zeros((m, n))
     M = np.empty((n, n))
     L = np.empty((n, n))
     dq = np.empty(n)
+    _set_dependent(q, dim, n_pts, angp, const, dep, ang)
     evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
+    _mask_rows(phi, J, nd, dep)
     converged = False
     iterations = 0
     for it in range(max_iterations):
         iterations = it + 1
         _normal_matrix(J, w_eff, alpha, M)
         # eq. (10); weight-0 coordinates feel eps only in the matrix (a damping, no bias)
-        rhs = target - (w_eff - eps) * q - J.T @ (alpha * phi + lam)
+        rhs = target - w_meas * q - J.T @ (alpha * phi + lam)
         _cholesky(M, L)
         _chol_solve(L, rhs, dq)
-        q += dq
+        # Backtracking on the augmented Lagrangian (the Gauss-Newton step is a descent
+        # direction of it): without it, large residuals (a non-rigid foot, a spike) make
+        # the iteration oscillate and diverge.
+        f0 = _merit(q, q_star, w_meas, phi, lam, alpha)
+        step = 1.0
+        q_try = q + dq
+        # Near convergence the merit changes at round-off level: take full steps there.
+        tries = 8 if np.max(np.abs(dq)) > 1e4 * dq_tol else 0
+        for _ in range(tries):
+            q_try = q + step * dq
+            evaluate(q_try, dim, n_pts, pairs, L2, angp, const, phi, J, False)
+            _mask_rows_phi(phi, nd, dep)
+            if _merit(q_try, q_star, w_meas, phi, lam, alpha) <= f0:
+                break
+            step *= 0.5
+        q[:] = q_try
+        dq *= step
+        _set_dependent(q, dim, n_pts, angp, const, dep, ang)
         evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
+        _mask_rows(phi, J, nd, dep)
         lam += alpha * phi                                # lambda += alpha Phi
-        if np.max(np.abs(dq)) <= dq_tol and np.max(np.abs(phi)) <= phi_tol:
+        size = np.max(np.abs(dq)) if n else 0.0
+        worst = np.max(np.abs(phi)) if m else 0.0
+        if size <= dq_tol and worst <= phi_tol:
             converged = True
             break
     _normal_matrix(J, w_eff, alpha, M)
     _cholesky(M, L)
+    Jfull = np.zeros((m, n))
+    phi_full = np.zeros(m)
+    evaluate(q, dim, n_pts, pairs, L2, angp, const, phi_full, Jfull, True)
+    zeros = np.zeros(m)
     qd = np.empty(n)
-    _refined(L, J, wv, np.zeros(m), eps, alpha, refinements, qd)           # eq. (11)
+    _refined(L, J, w_meas, xv, zeros, alpha, refinements, qd)            # eq. (11)
+    _dependent_rates(Jfull, qd, zeros, nd, dep, n)
     conv = np.empty(m)
     convective(q, qd, dim, n_pts, pairs, angp, const, conv)
+    conv_masked = conv.copy()
+    for j in range(na):
+        if dep[j]:
+            conv_masked[nd + j] = 0.0
     qdd = np.empty(n)
-    _refined(L, J, wa, conv, eps, alpha, refinements, qdd)                  # eq. (12)
-    res = math.sqrt(np.sum(phi * phi))
-    v = J @ qd
+    _refined(L, J, w_meas, xa, conv_masked, alpha, refinements, qdd)     # eq. (12)
+    _dependent_rates(Jfull, qdd, conv, nd, dep, n)
+    res = math.sqrt(np.sum(phi_full * phi_full))
+    v = Jfull @ qd
     vres = math.sqrt(np.sum(v * v))
-    acc = J @ qdd + conv
+    acc = Jfull @ qdd + conv
     ares = math.sqrt(np.sum(acc * acc))
-    return q, qd, qdd, lam, J, res, vres, ares, iterations, converged
+    return q, qd, qdd, lam, Jfull, res, vres, ares, iterations, converged
 
 
 @njit(cache=True)

@@ -18,11 +18,11 @@ import yaml
 
 from kc_ros.constraints import Constraints
 from kc_ros.errors import ModelError
+from kc_ros.placement import parse_rule, place
 
 _TOP_KEYS = ('name', 'dimension', 'markers', 'fixed', 'points', 'links', 'bodies', 'angles',
-             'drivers', 'weights', 'calibration')
+             'drivers', 'weights', 'calibration', 'calibration_markers')
 _ANGLE_KEYS = ('vector', 'reference', 'axis')
-_POINT_KEYS = ('between', 'at', 'mean')
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,14 @@ class Model:
     weights : ndarray, shape (n_coords,)
         Diagonal of W for the measured coordinates (default 1.0).
     point_rules : dict
-        Placement rules of unmeasured points: name -> ('between', a, b, at) or
-        ('mean', names).
+        Placement rules of unmeasured points for calibration (`kc_ros.placement`).
+    bodies : dict
+        Body name -> its point names.
+    calibration_markers : tuple of str
+        Markers seen only in calibration trials (e.g. epicondyles), usable in rules.
+    templates : dict
+        After calibration: unmeasured point -> (marker names, their positions (k, 3), the
+        point (3,)) in one calibration frame; used to place the point at a stream's start.
     constraints : Constraints
     source : str
         The file the model came from ('<dict>' otherwise).
@@ -77,8 +83,11 @@ class Model:
     weights: np.ndarray
     point_rules: dict
     bodies: dict
+    calibration_markers: tuple
+    point_specs: dict
     source: str
     constraints: Constraints = field(repr=False, compare=False)
+    templates: dict = field(default_factory=dict, compare=False)
 
     @property
     def point_names(self):
@@ -213,8 +222,9 @@ def model_from_dict(data, source='<dict>'):
     if not isinstance(name, str) or not name:
         raise _err(source, 'name', f'must be a non-empty string, got {name!r}')
     dim = data.get('dimension')
-    if dim not in (2, 3) or isinstance(dim, bool):
+    if isinstance(dim, bool) or not isinstance(dim, (int, float)) or dim not in (2, 3):
         raise _err(source, 'dimension', f'must be 2 or 3, got {dim!r}')
+    dim = int(dim)
 
     markers = _name_list(source, 'markers', data.get('markers'), allow_empty=False)
     fixed_map = _mapping(source, 'fixed', data.get('fixed'))
@@ -245,31 +255,6 @@ def model_from_dict(data, source='<dict>'):
         if p not in index:
             raise _err(source, key, f'unknown point {p!r} (known: {", ".join(index)})')
         return index[p]
-
-    rules = {}
-    for pname, rule in points_map.items():
-        key = f'points.{pname}'
-        rule = _mapping(source, key, rule)
-        bad = sorted(set(rule) - set(_POINT_KEYS))
-        if bad:
-            raise _err(source, f'{key}.{bad[0]}', f'unknown key (valid: {", ".join(_POINT_KEYS)})')
-        if 'between' in rule:
-            ab = _name_list(source, f'{key}.between', rule['between'])
-            if len(ab) != 2:
-                raise _err(source, f'{key}.between', 'must name exactly two points')
-            for p in ab:
-                if p not in markers and p not in fixed_names:
-                    raise _err(source, f'{key}.between', f'{p!r} is not a marker or fixed point')
-            at = _number(source, f'{key}.at', rule.get('at', 0.5))
-            rules[pname] = ('between', ab[0], ab[1], at)
-        elif 'mean' in rule:
-            names = _name_list(source, f'{key}.mean', rule['mean'], allow_empty=False)
-            for p in names:
-                if p not in markers and p not in fixed_names:
-                    raise _err(source, f'{key}.mean', f'{p!r} is not a marker or fixed point')
-            rules[pname] = ('mean', tuple(names))
-        elif 'at' in rule:
-            raise _err(source, f'{key}.at', 'needs `between`')
 
     pairs, lengths, sources = [], [], []
     links = data.get('links') or []
@@ -309,6 +294,19 @@ def model_from_dict(data, source='<dict>'):
             pairs.append((ia, ib))
             lengths.append(math.nan)
             sources.append(str(bname))
+
+    calib_markers = _name_list(source, 'calibration_markers', data.get('calibration_markers'))
+    for c in calib_markers:
+        if c in index or c in angle_names:
+            raise _err(source, 'calibration_markers', f'{c!r} is already a model point or angle')
+    known = set(markers) | set(fixed_names) | set(calib_markers)
+    rules = {}
+    for pname, rule in points_map.items():
+        key = f'points.{pname}'
+        r = parse_rule(source, key, _mapping(source, key, rule), known, bodies)
+        if r is not None:
+            rules[pname] = r
+        known.add(pname)
 
     angle_rows = []
     n_cp = len(coord_points)
@@ -366,7 +364,8 @@ def model_from_dict(data, source='<dict>'):
 
     _check_determined(source, dim, coord_points, markers, pairs, angle_rows)
 
-    _apply_calibration(source, data.get('calibration'), index, pairs, lengths)
+    templates = _apply_calibration(source, data.get('calibration'), index, pairs, lengths,
+                                   markers, unmeasured)
     pairs_arr = np.array(pairs, int).reshape(-1, 2)
     lengths_arr = np.array(lengths, float)
     fixed_arr = np.array(fixed, float).reshape(-1, 3)
@@ -380,15 +379,40 @@ def model_from_dict(data, source='<dict>'):
                  lengths=lengths_arr, pair_sources=tuple(sources),
                  angle_points=tuple(tuple(r) for r in angle_rows),
                  driver_names=tuple(drivers), weights=weights, point_rules=rules,
-                 bodies=bodies, source=source, constraints=constraints)
+                 bodies=bodies, calibration_markers=tuple(calib_markers),
+                 point_specs={p: points_map[p] for p in unmeasured}, source=source,
+                 constraints=constraints, templates=templates)
 
 
-def _apply_calibration(source, calib, index, pairs, lengths):
-    """Fill open distances from the ``calibration: {distances: [[a, b, L], ...]}`` section."""
+def _apply_calibration(source, calib, index, pairs, lengths, markers, unmeasured):
+    """
+    Fill open distances from the ``calibration`` section; return its templates.
+
+    ``calibration: {distances: [[a, b, L], ...], templates: {P: {markers: [...],
+    positions: [[x, y, z], ...], point: [x, y, z]}}, spread: [...]}``.
+    """
     calib = _mapping(source, 'calibration', calib)
-    bad = sorted(set(calib) - {'distances', 'spread'})
+    bad = sorted(set(calib) - {'distances', 'spread', 'templates'})
     if bad:
-        raise _err(source, f'calibration.{bad[0]}', 'unknown key (valid: distances, spread)')
+        raise _err(source, f'calibration.{bad[0]}',
+                   'unknown key (valid: distances, spread, templates)')
+    templates = {}
+    for pname, spec in _mapping(source, 'calibration.templates', calib.get('templates')).items():
+        key = f'calibration.templates.{pname}'
+        if pname not in unmeasured:
+            raise _err(source, key, 'is not an unmeasured point of this model')
+        spec = _mapping(source, key, spec)
+        names = _name_list(source, f'{key}.markers', spec.get('markers'), allow_empty=False)
+        for n in names:
+            if n not in markers:
+                raise _err(source, f'{key}.markers', f'{n!r} is not a marker')
+        try:
+            pos = np.array(spec.get('positions'), float).reshape(len(names), 3)
+            point = np.array(spec.get('point'), float).reshape(3)
+        except (TypeError, ValueError):
+            raise _err(source, key, 'positions must be one [x, y, z] per marker and point '
+                                    'one [x, y, z]') from None
+        templates[pname] = (tuple(names), pos, point)
     where = {}
     for k, (ia, ib) in enumerate(pairs):
         where.setdefault(frozenset((ia, ib)), []).append(k)
@@ -408,6 +432,7 @@ def _apply_calibration(source, calib, index, pairs, lengths):
         for k in ks:
             if math.isnan(lengths[k]):
                 lengths[k] = length
+    return templates
 
 
 def save_model(model, path, spread=None):
@@ -423,6 +448,10 @@ def save_model(model, path, spread=None):
             in zip(model.pairs, model.lengths, model.pair_sources)
             if src != 'link' and np.isfinite(L)]
     data['calibration'] = {'distances': dist}
+    if model.templates:
+        data['calibration']['templates'] = {
+            p: {'markers': list(names), 'positions': pos.tolist(), 'point': point.tolist()}
+            for p, (names, pos, point) in model.templates.items()}
     if spread is not None:
         data['calibration']['spread'] = [float(x) for x in spread]
     Path(path).write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
@@ -443,15 +472,7 @@ def model_dict(model):
     links = [[names[a], names[b], None if not np.isfinite(L) else float(L)]
              for (a, b), L, src in zip(model.pairs, model.lengths, model.pair_sources)
              if src == 'link']
-    points = {}
-    for p in model.unmeasured_names:
-        rule = model.point_rules.get(p)
-        if rule is None:
-            points[p] = None
-        elif rule[0] == 'between':
-            points[p] = {'between': [rule[1], rule[2]], 'at': rule[3]}
-        else:
-            points[p] = {'mean': list(rule[1])}
+    points = {p: model.point_specs.get(p) for p in model.unmeasured_names}
     weights = {}
     for i, p in enumerate(model.marker_names):
         if model.weights[i * dim] != 1.0:
@@ -465,7 +486,9 @@ def model_dict(model):
                       for i, f in enumerate(model.fixed_names)},
             'points': points, 'links': links,
             'bodies': {b: list(m) for b, m in model.bodies.items()},
-            'angles': angles, 'drivers': list(model.driver_names), 'weights': weights}
+            'angles': angles, 'drivers': list(model.driver_names), 'weights': weights,
+            **({'calibration_markers': list(model.calibration_markers)}
+               if model.calibration_markers else {})}
 
 
 def _check_determined(source, dim, coord_points, markers, pairs, angle_rows):
@@ -485,19 +508,26 @@ def _check_determined(source, dim, coord_points, markers, pairs, angle_rows):
                        f'(put it in bodies or links)')
 
 
-def calibrate(model, markers, min_fraction=0.5):
+def calibrate(model, markers, extra=None, min_fraction=0.5):
     """
     Fill the open lengths of a model from frames of marker data.
 
-    Each open distance is the median over frames of the measured distance,
-    ignoring frames where a point is missing; unmeasured points are placed by
-    their rule (``between``/``at`` or ``mean``) in each frame first.
+    Unmeasured points are placed by their rules (`kc_ros.placement`) in each
+    frame first. The distances of a body come from one rigid shape, the
+    coordinate-wise median of its frames aligned on each other (Kabsch) over the
+    frames where all its points are seen: medians of the distances one by one
+    are not, in general, the distances of any rigid shape once a body has more
+    than four points, and the projection could then never satisfy them. A link
+    of open length, or a body never fully seen, takes the median of its
+    distance over the frames where both ends are seen.
 
     Parameters
     ----------
     model : Model
     markers : ndarray, shape (n_frames, n_markers, 3) or (n_frames, n_markers, dimension)
-        Metres, NaN = missing.
+        Metres, NaN = missing, in model marker order.
+    extra : dict, optional
+        Calibration-only markers: name -> ndarray (n_frames, 3).
     min_fraction : float
         Minimum fraction of frames in which both ends of a distance must be seen.
 
@@ -505,32 +535,86 @@ def calibrate(model, markers, min_fraction=0.5):
     -------
     calibrated : Model
     spread : ndarray, shape (n_dist,)
-        Standard deviation over frames of each distance (metres; 0 for known ones):
-        how rigid the body was in the calibration trial.
+        Standard deviation over frames of each distance (metres): how rigid the body
+        was in the calibration trial.
 
     """
     markers = np.asarray(markers, float)
     if markers.ndim != 3 or markers.shape[1] != model.n_markers:
         raise ModelError(f'{model.source}: calibration data must have shape '
                          f'(n_frames, {model.n_markers}, 3), got {markers.shape}')
-    P = point_table(model, markers)
+    P = point_table(model, markers, extra)
     lengths = model.lengths.copy()
     spread = np.zeros_like(lengths)
+    names = model.point_names + model.fixed_names
+    index = {n: i for i, n in enumerate(names)}
+    shapes = {b: _body_shape(P[:, [index[n] for n in pts]], min_fraction)
+              for b, pts in model.bodies.items()}
     for k, (ia, ib) in enumerate(model.pairs):
         d = np.linalg.norm(P[:, ia] - P[:, ib], axis=1)
         ok = np.isfinite(d)
-        if np.isnan(model.lengths[k]):
-            names = model.point_names + model.fixed_names
+        src = model.pair_sources[k]
+        shape = shapes.get(src) if src != 'link' else None
+        if np.isnan(model.lengths[k]) and shape is not None:
+            members = model.bodies[src]
+            a, b = members.index(names[ia]), members.index(names[ib])
+            lengths[k] = float(np.linalg.norm(shape[a] - shape[b]))
+        elif np.isnan(model.lengths[k]):
             if ok.mean() < min_fraction:
                 raise ModelError(
                     f'{model.source}: cannot calibrate the distance {names[ia]}-{names[ib]}: '
                     f'both points seen in {ok.sum()} of {len(d)} frames')
             lengths[k] = float(np.median(d[ok]))
         spread[k] = float(np.std(d[ok])) if ok.any() else math.nan
-    return model.with_lengths(lengths), spread
+    calibrated = model.with_lengths(lengths)
+    return replace(calibrated, templates=_templates(model, P)), spread
 
 
-def point_table(model, markers):
+def _body_shape(X, min_fraction):
+    """
+    Median rigid shape (n, 3) of a cluster seen in frames X (n_frames, n, 3).
+
+    None when fewer than `min_fraction` of the frames see the whole cluster.
+    """
+    full = np.isfinite(X).all(axis=(1, 2))
+    if not full.any() or full.mean() < min_fraction:
+        return None
+    F = X[full]
+    ref = F[0] - F[0].mean(axis=0)
+    aligned = np.empty_like(F)
+    for _ in range(2):                 # align on the first frame, then on the median shape
+        for k in range(len(F)):
+            c = F[k] - F[k].mean(axis=0)
+            u, _, vt = np.linalg.svd(ref.T @ c)
+            d = np.sign(np.linalg.det(u @ vt)) or 1.0
+            aligned[k] = c @ (u @ np.diag([1.0, 1.0, d]) @ vt).T
+        ref = np.median(aligned, axis=0)
+    return ref
+
+
+def _templates(model, P):
+    """For each unmeasured point, its position among the markers of its best-seen body."""
+    index = {n: i for i, n in enumerate(model.point_names)}
+    out = {}
+    for pname in model.unmeasured_names:
+        best = None
+        for members in model.bodies.values():
+            if pname not in members:
+                continue
+            mk = [n for n in members if n in model.marker_names]
+            if len(mk) < 3:
+                continue
+            cols = [index[n] for n in mk] + [index[pname]]
+            full = np.isfinite(P[:, cols]).all(axis=(1, 2))
+            if full.any() and (best is None or len(mk) > len(best[0])):
+                k = int(np.flatnonzero(full)[0])
+                best = (tuple(mk), P[k, cols[:-1]].copy(), P[k, cols[-1]].copy())
+        if best is not None:
+            out[pname] = best
+    return out
+
+
+def point_table(model, markers, extra=None):
     """
     Positions of markers, unmeasured points (by rule) and fixed points per frame.
 
@@ -540,17 +624,19 @@ def point_table(model, markers):
     markers = np.asarray(markers, float)
     n_frames = markers.shape[0]
     dim = model.dimension
-    P = np.full((n_frames, model.n_points + len(model.fixed_names), 3), np.nan)
+    n_all = model.n_points + len(model.fixed_names)
+    P = np.full((n_frames, n_all + len(model.calibration_markers), 3), np.nan)
     P[:, :model.n_markers, :dim] = markers[:, :, :dim]
     if dim == 2:
         P[:, :model.n_markers, 2] = 0.0
-    P[:, model.n_points:] = model.fixed
-    names = {n: i for i, n in enumerate(model.point_names + model.fixed_names)}
+    P[:, model.n_points:n_all] = model.fixed
+    names = model.point_names + model.fixed_names + model.calibration_markers
+    index = {n: i for i, n in enumerate(names)}
+    for j, c in enumerate(model.calibration_markers):
+        if extra is not None and c in extra:
+            P[:, n_all + j, :dim] = np.asarray(extra[c], float)[:, :dim]
+    measured = {b: [n for n in pts if n in model.marker_names]
+                for b, pts in model.bodies.items()}
     for pname, rule in model.point_rules.items():
-        i = names[pname]
-        if rule[0] == 'between':
-            a, b, at = P[:, names[rule[1]]], P[:, names[rule[2]]], rule[3]
-            P[:, i] = a + at * (b - a)
-        else:
-            P[:, i] = np.mean([P[:, names[m]] for m in rule[1]], axis=0)
-    return P
+        P[:, index[pname]] = place(rule, P, index, measured, model.source)
+    return P[:, :n_all]

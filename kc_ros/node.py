@@ -1,15 +1,10 @@
 """
-The live node ``kc_node``: raw marker clouds in, consistent kinematics out.
+The live node ``kc_node``: a thin shell over `kc_ros.pipeline.Pipeline` (DESIGN.md, Topics).
 
-A thin shell over `kc_ros.pipeline.Pipeline` (DESIGN.md, Topics): each
-``markers`` cloud is converted (`markers_from_cloud`), stepped through the
-pipeline and published as clouds, a trajectory and joint states carrying the
-input's header. Parameters are those of `kc_ros.params.SPEC`, checked by the
-same `validate` as the bag tool's, at start and on every ``set_parameters``.
-
-Run it as ``kc_node --ros-args --params-file config/kc_node.yaml [-p name:=value]``
-or ``python -m kc_ros.node ...``. Exit status: 0 after Ctrl-C or SIGTERM, 2 for
-invalid parameters or model.
+Each ``markers`` cloud is converted, stepped and published with the input's header.
+Parameters are `kc_ros.params.SPEC`, checked by the bag tool's `validate` at start and on
+every ``set_parameters``. ``kc_node --ros-args --params-file config/kc_node.yaml``; exit
+status 0 after Ctrl-C or SIGTERM, 2 for invalid parameters or model.
 """
 
 import math
@@ -23,12 +18,12 @@ import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
-from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterTypeException as TypeRefused
+from rclpy.exceptions import InvalidParameterValueException as ValueRefused
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from trajectory_msgs.msg import JointTrajectory
@@ -43,67 +38,63 @@ from kc_ros.pipeline import Pipeline, RECONSTRUCTED, UNRECOVERABLE
 
 INF = float('inf')
 _INT_MAX = 2**63 - 1
-# Descriptor ranges: never stricter than `validate`, which stays the authority (an open
-# bound such as penalty > 0 is checked there).
+# Descriptor ranges, never stricter than `validate` (which checks open bounds: penalty > 0)
 _RANGES = {'smoother.gamma': (0.5, INF), 'smoother.beta': (0.25, INF),
            'smoother.cutoff_hz': (0.0, INF), 'smoother.damping': (0.0, 1.0),
            'smoother.max_gap': (0.0, INF), 'projection.penalty': (0.0, INF),
            'projection.tolerance': (0.0, INF), 'diagnostics_period': (0.0, INF),
            'projection.max_iterations': (1, _INT_MAX), 'qos_depth': (1, _INT_MAX)}
-_READ_ONLY = ('qos_depth',)   # the queues are made once; changing it needs a restart
-# Drop reasons always listed in /diagnostics (CloudFormatError reasons, then the pipeline's).
+_READ_ONLY = ('qos_depth',)   # the queues are made once
+# Drop reasons always in /diagnostics (CloudFormatError's, the pipeline's, the node's)
 REASONS = ('point_count', 'fields', 'datatype', 'endianness', 'layout', 'truncated',
            'all_missing', 'stamp_order', 'internal_error')
 
 
 def frame_reason(exc):
-    """One-word reason of a dropped frame (the ``dropped.<reason>`` diagnostics key)."""
-    reason = getattr(exc, 'reason', None)
-    if reason:
-        return reason
-    text = str(exc)
-    for key, reason in (('not after', 'stamp_order'), ('all markers missing', 'all_missing'),
-                        ('must have shape', 'point_count')):
-        if key in text:
-            return reason
-    return 'frame'
+    """One-word reason of a dropped frame (CloudFormatError has one; else from the text)."""
+    keys = {'not after': 'stamp_order', 'all markers': 'all_missing', 'shape': 'point_count'}
+    return getattr(exc, 'reason', None) or next(
+        (r for k, r in keys.items() if k in str(exc)), 'frame')
 
 
 class FrameStats:
     """Counters of the stream since the node started, published on /diagnostics."""
 
     def __init__(self):
-        self.received = self.published = self.lost = self.restarts = self.changes = 0
-        self.dropped = dict.fromkeys(REASONS, 0)
+        self.received = self.published = self.missed = self.restarts = self.changes = 0
         self.n_ok = self.not_converged = self.iterations_sum = 0
-        self.last = None
-        self.res_max = [0.0, 0.0, 0.0]
-        self.ms_sum = self.ms_max = 0.0
-        self.reported = (0, 0)   # (dropped, internal errors) at the last report
+        self.dropped = dict.fromkeys(REASONS, 0)
+        self.last, self._seq, self.reported = None, None, (0, 0)   # (drops, errors) reported
+        self.res_max, self.ms_sum, self.ms_max = [0.0] * 3, 0.0, 0.0
 
-    def drop(self, reason):
-        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+    def sequence(self, seq):
+        """
+        Count frames lost in transport or discarded by the full queue: sequence number gaps.
+
+        Neither rclpy nor Fast DDS report the queue's discards. One publisher per topic is
+        assumed (a number that goes back restarts the count); None (unsupported) is ignored.
+
+        """
+        if seq is not None and self._seq is not None and seq > self._seq:
+            self.missed += seq - self._seq - 1
+        self._seq = seq if seq is not None else self._seq
 
     def frame(self, est, ms):
         """Account one processed frame (its `Estimate`, compute time in ms)."""
         res = (est.residual, est.velocity_residual, est.acceleration_residual)
         self.res_max = [max(m, r) if math.isfinite(r) else m for m, r in zip(self.res_max, res)]
-        self.last = dict(res=res, iterations=int(est.iterations), ms=ms,
-                         reconstructed=int(np.sum(est.point_status == RECONSTRUCTED)),
-                         unrecoverable=int(np.sum(est.point_status == UNRECOVERABLE)))
-        self.n_ok += 1
-        self.iterations_sum += int(est.iterations)
+        self.last = (res, int(est.iterations), ms, int(np.sum(est.point_status == RECONSTRUCTED)),
+                     int(np.sum(est.point_status == UNRECOVERABLE)))
+        self.n_ok, self.iterations_sum = self.n_ok + 1, self.iterations_sum + est.iterations
         self.not_converged += not est.converged
         self.restarts += bool(est.restarted)
-        self.ms_sum += ms
-        self.ms_max = max(self.ms_max, ms)
+        self.ms_sum, self.ms_max = self.ms_sum + ms, max(self.ms_max, ms)
 
     def report(self, period):
         """Ordered statistics for `diagnostics_from_stats` (level, message, key-values)."""
-        n_drop = sum(self.dropped.values())
-        new_drop = n_drop - self.reported[0]
-        new_err = self.dropped['internal_error'] - self.reported[1]
-        self.reported = (n_drop, self.dropped['internal_error'])
+        n_drop, n_err = sum(self.dropped.values()), self.dropped['internal_error']
+        new_drop, new_err = n_drop - self.reported[0], n_err - self.reported[1]
+        self.reported = (n_drop, n_err)
         level, message = 'OK', 'processing' if self.received else 'waiting for markers'
         if new_err:
             level, message = 'ERROR', f'{new_err} internal error(s) in the last {period:g} s'
@@ -111,29 +102,25 @@ class FrameStats:
             level, message = 'WARN', f'{new_drop} frame(s) dropped in the last {period:g} s'
         stats = {'level': level, 'message': message, 'frames_received': self.received,
                  'frames_published': self.published, 'frames_dropped': n_drop,
-                 'frames_lost_in_transport': self.lost}
+                 'frames_missed': self.missed}
         stats.update({f'dropped.{k}': v for k, v in self.dropped.items()})
-        last = self.last or dict(res=(math.nan,) * 3, iterations=0, ms=math.nan,
-                                 reconstructed=0, unrecoverable=0)
+        res, its, ms, n_rec, n_unr = self.last or ((math.nan,) * 3, 0, math.nan, 0, 0)
         for i, kind in enumerate(('position', 'velocity', 'acceleration')):
-            stats[f'residual.{kind}.last'] = f'{last["res"][i]:.3e}'
+            stats[f'residual.{kind}.last'] = f'{res[i]:.3e}'
             stats[f'residual.{kind}.max'] = f'{self.res_max[i]:.3e}'
         n = max(self.n_ok, 1)
-        stats.update({'iterations.last': last['iterations'],
-                      'iterations.mean': f'{self.iterations_sum / n:.3f}',
-                      'not_converged': self.not_converged,
-                      'compute_ms.last': f'{last["ms"]:.3f}',
+        stats.update({'iterations.last': its, 'iterations.mean': f'{self.iterations_sum / n:.3f}',
+                      'not_converged': self.not_converged, 'compute_ms.last': f'{ms:.3f}',
                       'compute_ms.mean': f'{self.ms_sum / n:.3f}',
-                      'compute_ms.max': f'{self.ms_max:.3f}',
-                      'points.reconstructed': last['reconstructed'],
-                      'points.unrecoverable': last['unrecoverable'],
-                      'smoother_restarts': self.restarts, 'parameter_changes': self.changes})
+                      'compute_ms.max': f'{self.ms_max:.3f}', 'points.reconstructed': n_rec,
+                      'points.unrecoverable': n_unr, 'smoother_restarts': self.restarts,
+                      'parameter_changes': self.changes})
         return stats
 
 
 class KcNode(Node):
     """
-    The ROS 2 node: subscribes ``markers``, publishes ``consistent/*``, ``joint_states``.
+    Subscribes ``markers``; publishes ``consistent/*``, ``joint_states``, ``/diagnostics``.
 
     Parameters
     ----------
@@ -145,7 +132,7 @@ class KcNode(Node):
     Raises
     ------
     ParamError, ModelError
-        Invalid parameters or model; the message names the parameter or file.
+        Invalid parameters or model.
 
     """
 
@@ -158,72 +145,60 @@ class KcNode(Node):
         except BaseException:
             self.destroy_node()
             raise
-        self._stats = FrameStats()
-        self._warn = {}   # reason -> logger: one throttle per reason
+        self._stats, self._warn = FrameStats(), {}   # reason -> logger: a throttle each
         depth = self._params['qos_depth']
-        # Best effort accepts both reliable and best-effort publishers.
-        qos_in = QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
-                            reliability=ReliabilityPolicy.BEST_EFFORT,
+        # keep-last, volatile; a best-effort reader matches reliable writers too
+        qos_in = QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
                             durability=DurabilityPolicy.VOLATILE)
-        qos_out = QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
-                             reliability=ReliabilityPolicy.RELIABLE,
+        qos_out = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
         self._pub = {name: self.create_publisher(kind, name, qos_out) for name, kind in (
             ('consistent/markers', PointCloud2), ('consistent/velocities', PointCloud2),
             ('consistent/accelerations', PointCloud2),
             ('consistent/coordinates', JointTrajectory), ('joint_states', JointState),
             ('/diagnostics', DiagnosticArray))}
-        events = SubscriptionEventCallbacks(message_lost=self._on_lost)
-        self._sub = self.create_subscription(PointCloud2, 'markers', self._on_markers, qos_in,
-                                             event_callbacks=events)
+        self._sub = self.create_subscription(PointCloud2, 'markers', self._on_markers, qos_in)
         self._timer = self.create_timer(self._params['diagnostics_period'], self._diagnose)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.get_logger().info(
-            f'model {self._model.name!r} ({self._model.n_markers} markers) from '
-            f'{self._params.model_path()}, method {self._params["method"]}; listening on '
-            f'{self._sub.topic_name}')
+        self.get_logger().info(f'model {self._params.model_path()}, method '
+                               f'{self._params["method"]}, input {self._sub.topic_name}')
 
     def _declare(self, params_dir):
         """Declare every parameter of SPEC; return the validated `Params`."""
         values = {}
         for name, (default, text) in SPEC.items():
-            lo_hi = _RANGES.get(name)
             desc = ParameterDescriptor(description=text, read_only=name in _READ_ONLY)
-            if isinstance(default, float) and lo_hi:
-                desc.floating_point_range = [FloatingPointRange(
-                    from_value=lo_hi[0], to_value=lo_hi[1], step=0.0)]
-            elif isinstance(default, int) and lo_hi:
-                desc.integer_range = [IntegerRange(from_value=lo_hi[0], to_value=lo_hi[1],
-                                                   step=1)]
+            lo, hi = _RANGES.get(name, (None, None))
+            if isinstance(lo, float):
+                desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
+            elif isinstance(lo, int):
+                desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
             try:
                 values[name] = self.declare_parameter(name, default, desc).value
             except ParameterException as exc:
                 raise self._declare_error(name, default, exc) from None
-        unknown = sorted(n for n in self._parameter_overrides if not self.has_parameter(n))
-        if unknown:
-            raise ParamError(f'{self.get_fully_qualified_name()}: unknown parameter '
-                             f'{unknown[0]!r} (known: {", ".join(SPEC)})')
         source = self.get_fully_qualified_name()
+        unknown = sorted(n for n in self._parameter_overrides if not self.has_parameter(n))
+        if unknown:   # rclpy ignores them; load_params refuses them
+            raise ParamError(f'{source}: unknown parameter {unknown[0]!r} '
+                             f'(known: {", ".join(SPEC)})')
         return Params(MappingProxyType(validate(values, source)), source, params_dir)
 
     def _declare_error(self, name, default, exc):
         """Say which override rclpy refused at declaration, and why."""
-        value = self._parameter_overrides[name].value
-        where = f'{self.get_fully_qualified_name()}: {name}'
-        if isinstance(exc, InvalidParameterTypeException):
-            hint = ' (write floats with a decimal point, e.g. 40.0)' \
-                if isinstance(default, float) and isinstance(value, int) else ''
-            return ParamError(f'{where}: must be of type {type(default).__name__}, got '
-                              f'{value!r}{hint}')
-        if isinstance(exc, InvalidParameterValueException) and name in _RANGES:
-            lo, hi = _RANGES[name]
-            bound = f'>= {lo}' if hi in (INF, _INT_MAX) else f'in [{lo}, {hi}]'
-            return ParamError(f'{where}: must be {bound}, got {value!r}')
-        return ParamError(f'{where}: {exc}')
+        value, (lo, hi) = self._parameter_overrides[name].value, _RANGES.get(name, (0, 0))
+        why = str(exc)
+        if isinstance(exc, TypeRefused):
+            why = f'must be of type {type(default).__name__}' + (
+                ' (write 40.0, not 40)' if isinstance(default, float) else '')
+        elif isinstance(exc, ValueRefused):
+            why = f'must be >= {lo}' if hi in (INF, _INT_MAX) else f'must be in [{lo}, {hi}]'
+        return ParamError(f'{self.get_fully_qualified_name()}: {name}: {why}, got {value!r}')
 
     # -- frames -----------------------------------------------------------------------
-    def _on_markers(self, msg):
+    def _on_markers(self, msg, info):
         self._stats.received += 1
+        self._stats.sequence(info.get('publication_sequence_number'))
         try:
             start = time.perf_counter()
             markers = markers_from_cloud(msg, self._model.n_markers)
@@ -232,8 +207,7 @@ class KcNode(Node):
         except FrameError as exc:   # CloudFormatError included
             return self._drop(frame_reason(exc), msg, exc)
         except Exception as exc:   # a bug must not stop the stream
-            self.get_logger().error(f'internal error on frame {msg.header.stamp.sec}.'
-                                    f'{msg.header.stamp.nanosec:09d}: {exc!r}')
+            self.get_logger().error(f'internal error: {exc!r}')
             return self._drop('internal_error', msg, exc)
         header, pub = msg.header, self._pub
         pub['consistent/markers'].publish(cloud_from_points(est.points, header))
@@ -247,17 +221,11 @@ class KcNode(Node):
         self._stats.frame(est, ms)
 
     def _drop(self, reason, msg, exc):
-        self._stats.drop(reason)
-        if reason not in self._warn:
-            self._warn[reason] = rclpy.logging.get_logger(self.get_logger().name)
+        self._stats.dropped[reason] = self._stats.dropped.get(reason, 0) + 1
+        logger = self._warn.setdefault(reason, rclpy.logging.get_logger(self.get_logger().name))
         stamp = msg.header.stamp
-        self._warn[reason].warning(
-            f'dropped frame {stamp.sec}.{stamp.nanosec:09d} ({reason}): {exc}',
-            throttle_duration_sec=1.0)
-
-    def _on_lost(self, info):
-        # Samples the middleware reports as lost before they reached the queue.
-        self._stats.lost += int(info.total_count_change)
+        logger.warning(f'dropped frame {stamp.sec}.{stamp.nanosec:09d} ({reason}): {exc}',
+                       throttle_duration_sec=1.0)
 
     def _diagnose(self):
         stats = self._stats.report(self._params['diagnostics_period'])
@@ -288,32 +256,14 @@ class KcNode(Node):
         return SetParametersResult(successful=True)
 
 
-def params_file_dir(argv):
-    """Folder of the last ``--params-file`` among the ROS arguments of `argv`, or None."""
-    found, in_ros = None, False
-    for i, arg in enumerate(argv):
-        if arg == '--ros-args':
-            in_ros = True
-        elif arg == '--':
-            in_ros = False
-        elif in_ros and arg == '--params-file' and i + 1 < len(argv):
-            found = Path(argv[i + 1]).expanduser().resolve().parent
-    return found
-
-
 def main(argv=None):
     """
-    Run the node until Ctrl-C or SIGTERM.
+    Run the node until Ctrl-C or SIGTERM; return the exit status (0, or 2: bad parameters).
 
     Parameters
     ----------
     argv : list of str, optional
         Command line (``sys.argv`` by default), with ``--ros-args ...``.
-
-    Returns
-    -------
-    int
-        0 after a clean shutdown, 2 if the parameters or the model are invalid.
 
     """
     argv = sys.argv if argv is None else list(argv)
@@ -322,7 +272,9 @@ def main(argv=None):
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.ALL)
     node = None
     try:
-        node = KcNode(params_dir=params_file_dir(argv))
+        ros = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
+        files = [v for a, v in zip(ros, ros[1:]) if a == '--params-file']
+        node = KcNode(params_dir=Path(files[-1]).resolve().parent if files else None)
         rclpy.spin(node)
     except KcError as exc:
         rclpy.logging.get_logger('kc_node').error(f'not starting: {exc}')
@@ -330,9 +282,8 @@ def main(argv=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        if rclpy.ok():
+        if rclpy.ok():   # else a signal came while the node was being built
             raise
-        # a signal arrived while the node was being built: nothing to report
     finally:
         if node is not None:
             node.destroy_node()

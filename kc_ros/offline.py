@@ -17,20 +17,21 @@ import struct
 import sys
 import time
 from types import SimpleNamespace
+from typing import NamedTuple
 
 import numpy as np
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Header
 
 from kc_ros.bagio import BagReader, BagWriter
 from kc_ros.benchmark import central_differences, make_fourbar_trial, PATTERNS
 from kc_ros.conversions import (
-    CloudFormatError, diagnostics_from_stats, estimate_arrays_from_trajectory,
+    diagnostics_from_stats, estimate_arrays_from_trajectory,
     markers_from_cloud, NS_PER_S, stamp_from_ns, stamp_to_ns, stamp_to_sec)
-from kc_ros.errors import BagError, FrameError, KcError, ParamError
+from kc_ros.errors import BagError, FrameError, ParamError
 from kc_ros.metrics import eta, format_eta_table
 from kc_ros.model import load_model, Model
+from kc_ros.node import frame_reason, FrameStats
 from kc_ros.mocap_files import read_mocap
 from kc_ros.params import config_path, load_params, Params
 from kc_ros.pipeline import Pipeline
@@ -100,8 +101,7 @@ class FrameEncoder:
             fields += _cdr_string(name, 0) + struct.pack('<IBxxxI', 8 * i, _FLOAT64, 1)
         # height, width, fields, is_bigendian, point_step, row_step: all 4-aligned
         self._cloud_middle = (struct.pack('<III', 1, n_points, 3) + fields
-                              + struct.pack('<?xxxIII', False, 24, 24 * n_points,
-                                            24 * n_points))
+                              + struct.pack('<?xxxII', False, 24, 24 * n_points))
         self._cloud_bytes = 24 * n_points
         self._headers = {}  # frame_id -> (frame_id CDR, length)
         self._tails = {}    # (kind, body offset after the header) -> constant parts
@@ -167,6 +167,98 @@ class FrameEncoder:
         return b''.join(parts)
 
 
+class _Field(NamedTuple):
+    name: str
+    offset: int
+    datatype: int
+    count: int
+
+
+class _Cloud(NamedTuple):
+    """The PointCloud2 fields `markers_from_cloud` reads, plus the header."""
+
+    sec: int
+    nanosec: int
+    frame_id: str
+    height: int
+    width: int
+    fields: tuple
+    is_bigendian: bool
+    point_step: int
+    row_step: int
+    data: memoryview
+
+
+_LAYOUTS = {}   # CDR bytes of height .. row_step -> (height, width, fields, big, steps)
+
+
+def cloud_from_cdr(data):
+    """
+    Read a serialized ``sensor_msgs/PointCloud2`` (little-endian CDR) without rclpy.
+
+    A fast path for `process`: about 3x faster than ``deserialize_message`` for
+    small clouds, as the layout part (fields, steps) repeats from frame to
+    frame and is parsed once. Returns None for anything it does not read
+    (another encapsulation, a string that is not UTF-8, bytes that run
+    short), so the caller falls back to ``deserialize_message``.
+
+    Returns
+    -------
+    _Cloud or None
+        With the attributes of a PointCloud2 that `markers_from_cloud` uses;
+        ``data`` is a memoryview into ``data``.
+
+    """
+    try:
+        body = memoryview(data)[4:]
+        if bytes(data[:2]) != b'\x00\x01':
+            return None
+        sec, nanosec, n = struct.unpack_from('<iII', body, 0)
+        if n < 1 or body[11 + n] != 0:
+            return None
+        frame_id = bytes(body[12:11 + n]).decode()
+        at = 12 + n
+        at += -at % 4
+        # height .. row_step: the fields' names make its length vary; find its end
+        end = at + 12
+        (n_fields,) = struct.unpack_from('<I', body, at + 8)
+        for _ in range(n_fields):
+            (n,) = struct.unpack_from('<I', body, end)
+            end += 4 + n
+            end += -end % 4
+            end += 12          # offset, datatype (+3 padding), count
+        end += 12              # is_bigendian (+3 padding), point_step, row_step
+        key = bytes(body[at:end])
+        layout = _LAYOUTS.get(key)
+        if layout is None:
+            layout = _parse_layout(key)
+            if len(_LAYOUTS) < 64:
+                _LAYOUTS[key] = layout
+        (size,) = struct.unpack_from('<I', body, end)
+        if end + 4 + size + 1 > len(body):
+            return None
+        return _Cloud(sec, nanosec, frame_id, *layout, body[end + 4:end + 4 + size])
+    except (struct.error, IndexError, UnicodeDecodeError, ValueError):
+        return None
+
+
+def _parse_layout(raw):
+    height, width, n_fields = struct.unpack_from('<III', raw, 0)
+    at, fields = 12, []
+    for _ in range(n_fields):
+        (n,) = struct.unpack_from('<I', raw, at)
+        if n < 1 or raw[at + 3 + n] != 0:
+            raise ValueError('bad field name')
+        name = raw[at + 4:at + 3 + n].decode()
+        at += 4 + n
+        at += -at % 4
+        offset, datatype, count = struct.unpack_from('<IBxxxI', raw, at)
+        fields.append(_Field(name, offset, datatype, count))
+        at += 12
+    big, point_step, row_step = struct.unpack_from('<?xxxII', raw, at)
+    return height, width, tuple(fields), big, point_step, row_step
+
+
 # -- process ------------------------------------------------------------------------------
 class Progress:
     """
@@ -215,19 +307,6 @@ class Progress:
         if self.enabled:
             self.stream.write('\r' + ' ' * 79 + '\r')
             self.stream.flush()
-
-
-def drop_reason(exc):
-    """One-word reason of a dropped frame (`FrameError`), for the counts."""
-    if isinstance(exc, CloudFormatError):
-        return exc.reason
-    text = str(exc)
-    for key, reason in (('not after the previous', 'stamp_order'),
-                        ('all markers missing', 'all_missing'),
-                        ('markers must have shape', 'point_count'), ('time ', 'stamp')):
-        if key in text:
-            return reason
-    return 'other'
 
 
 @dataclass
@@ -284,7 +363,7 @@ class ProcessSummary:
                  f'  wall time {self.wall_s:.3f} s, {self.frames_per_second:,.0f} frames/s']
         for reason, count in sorted(self.dropped.items()):
             stamp, message = self.first_drops[reason]
-            lines.append(f'  dropped {count} x {reason} (first at stamp {stamp / 1e9:.9f} s: '
+            lines.append(f'  dropped {count} x {reason} (first at {stamp / 1e9:.9f} s: '
                          f'{message})')
         where = ('' if self.worst_residual_stamp_ns is None
                  else f' (stamp {self.worst_residual_stamp_ns / 1e9:.9f} s)')
@@ -307,54 +386,6 @@ def _model(model, params=None):
     if model is None:
         return load_model(_params(params).model_path())
     return load_model(model)
-
-
-class _Diagnostics:
-    """The /diagnostics statistics of one window of frames (node's layout)."""
-
-    def __init__(self, period_s):
-        self.period_ns = int(round(period_s * NS_PER_S))
-        self.frames_in = self.frames_out = self.rejected = 0
-        self.last_ns = None
-        self._reset()
-
-    def _reset(self):
-        self.window = 0
-        self.res = [0.0, 0.0, 0.0]
-        self.iterations = []
-        self.compute = []
-        self.not_converged = 0
-
-    def add(self, est, compute_s):
-        self.window += 1
-        self.res = [max(self.res[0], est.residual), max(self.res[1], est.velocity_residual),
-                    max(self.res[2], est.acceleration_residual)]
-        self.iterations.append(est.iterations)
-        self.compute.append(compute_s)
-        self.not_converged += not est.converged
-
-    def due(self, stamp_ns):
-        if self.last_ns is None:
-            self.last_ns = stamp_ns
-        return stamp_ns - self.last_ns >= self.period_ns
-
-    def stats(self, stamp_ns):
-        self.last_ns = stamp_ns
-        level = 'WARN' if self.not_converged else 'OK'
-        message = (f'{self.not_converged} frames not converged' if self.not_converged
-                   else 'consistent')
-        it = self.iterations or [0]
-        ms = [1e3 * c for c in self.compute] or [0.0]
-        stats = {'level': level, 'message': message, 'frames_in': self.frames_in,
-                 'frames_out': self.frames_out, 'frames_rejected': self.rejected,
-                 'window_frames': self.window,
-                 'position_residual_max': f'{self.res[0]:.3e}',
-                 'velocity_residual_max': f'{self.res[1]:.3e}',
-                 'acceleration_residual_max': f'{self.res[2]:.3e}',
-                 'iterations_mean': f'{np.mean(it):.2f}', 'iterations_max': max(it),
-                 'compute_ms_mean': f'{np.mean(ms):.4f}', 'compute_ms_max': f'{max(ms):.4f}'}
-        self._reset()
-        return stats
 
 
 def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC, force=False,
@@ -405,22 +436,18 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
                        f'{topics[input_topic].msg_type}, not {CLOUD}')
     if reader.error:
         raise BagError(f'{reader.error}; {out_path} not written')
-    pipe = Pipeline(model, params)
-    encoder = FrameEncoder(model)
-    diag = _Diagnostics(params['diagnostics_period'])
-    summary = ProcessSummary(str(in_path), str(out_path), input_topic)
-    bar = Progress(topics[input_topic].message_count,
-                   enabled=progress if progress is not None else None)
-    n_markers, depth = model.n_markers, params['qos_depth']
+    run = _Run(model, params, input_topic)
+    summary = run.summary
+    summary.input, summary.output = str(in_path), str(out_path)
+    bar = Progress(topics[input_topic].message_count, enabled=progress)
     start = time.perf_counter()
-    last_out = None
     writer = BagWriter(out_path, force=force)
     try:
         for topic in topics:
             if topic not in OUTPUT_TOPICS:
                 writer.add_channel(topic, reader.channel_info(topic))
         for topic, msg_type in OUTPUT_TOPICS.items():
-            writer.add_topic(topic, msg_type, depth=depth)
+            writer.add_topic(topic, msg_type, depth=params['qos_depth'])
         write = writer.write_serialized
         for topic, data, log_ns, publish_ns in reader.messages(decode=False):
             if topic in OUTPUT_TOPICS:
@@ -428,53 +455,12 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
                 continue
             write(topic, data, log_ns, publish_ns)
             summary.messages_copied += 1
-            if topic != input_topic:
-                continue
-            summary.frames_in += 1
-            diag.frames_in += 1
-            stamp_ns = None
-            try:
-                try:
-                    msg = deserialize_message(data, PointCloud2)
-                except Exception as exc:  # rclpy raises assorted types on bad CDR
-                    raise FrameError(f'cannot deserialize: {exc}') from exc
-                stamp_ns = stamp_to_ns(msg.header.stamp)
-                markers = markers_from_cloud(msg, n_markers)
-                t0 = time.perf_counter()
-                est = pipe.step(stamp_to_sec(msg.header.stamp), markers)
-                compute_s = time.perf_counter() - t0
-            except FrameError as exc:
-                reason = 'undecodable' if stamp_ns is None else drop_reason(exc)
-                summary.dropped[reason] = summary.dropped.get(reason, 0) + 1
-                summary.first_drops.setdefault(
-                    reason, (log_ns if stamp_ns is None else stamp_ns, str(exc)))
-                diag.rejected += 1
+            if topic == input_topic:
+                for out_topic, out_data in run.frame(data, log_ns):
+                    write(out_topic, out_data, log_ns, log_ns)
                 bar.update(summary.frames_in)
-                continue
-            head = encoder.header(stamp_ns, msg.header.frame_id)
-            write('/consistent/markers', encoder.cloud(head, est.points), log_ns, log_ns)
-            write('/consistent/velocities', encoder.cloud(head, est.point_velocities),
-                  log_ns, log_ns)
-            write('/consistent/accelerations', encoder.cloud(head, est.point_accelerations),
-                  log_ns, log_ns)
-            write('/consistent/coordinates', encoder.trajectory(head, est.q, est.qd, est.qdd),
-                  log_ns, log_ns)
-            write('/joint_states', encoder.joint_state(head, est.q, est.qd), log_ns, log_ns)
-            summary.frames_out += 1
-            last_out = (stamp_ns, log_ns)
-            diag.frames_out += 1
-            diag.add(est, compute_s)
-            summary.not_converged += not est.converged
-            if est.residual > summary.worst_residual or summary.worst_residual_stamp_ns is None:
-                summary.worst_residual = float(est.residual)
-                summary.worst_residual_stamp_ns = stamp_ns
-            if diag.due(stamp_ns):
-                _write_diagnostics(writer, diag, stamp_ns, log_ns)
-                summary.diagnostics += 1
-            bar.update(summary.frames_in)
-        if diag.window:  # the frames since the last /diagnostics
-            _write_diagnostics(writer, diag, *last_out)
-            summary.diagnostics += 1
+        for out_topic, out_data, log_ns in run.finish():
+            write(out_topic, out_data, log_ns, log_ns)
         summary.wall_s = time.perf_counter() - start
         writer.close()
     except BaseException as exc:
@@ -487,7 +473,594 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
     return summary
 
 
-def _write_diagnostics(writer, diag, stamp_ns, log_ns):
-    msg = diagnostics_from_stats(diag.stats(stamp_ns), stamp_from_ns(stamp_ns), NODE_NAME,
-                                 'kc_bag')
-    writer.write('/diagnostics', msg, log_ns, log_ns)
+class _Run:
+    """
+    The node's per-frame path over serialized input clouds (one stream).
+
+    ``frame(data, log_ns)`` returns the (topic, CDR bytes) to write for one
+    input message; /diagnostics come about once per ``diagnostics_period`` of
+    bag time, with the node's statistics (`kc_ros.node.FrameStats`).
+
+    """
+
+    def __init__(self, model, params, input_topic):
+        self.model, self.params = model, params
+        self.pipe = Pipeline(model, params)
+        self.encoder = FrameEncoder(model)
+        self.stats = FrameStats()
+        self.period_ns = int(round(params['diagnostics_period'] * NS_PER_S))
+        self.summary = ProcessSummary('', '', input_topic)
+        self.input_topic = input_topic
+        self._diag_ns = None    # stamp of the last /diagnostics (or of the first frame)
+        self._last = None       # (stamp ns, log ns) of the last frame with outputs
+        self._since = 0         # frames with outputs since the last /diagnostics
+
+    def _drop(self, reason, exc, stamp_ns):
+        summary = self.summary
+        summary.dropped[reason] = summary.dropped.get(reason, 0) + 1
+        summary.first_drops.setdefault(reason, (stamp_ns, str(exc)))
+        self.stats.drop(reason)
+        return []
+
+    def frame(self, data, log_ns):
+        summary, stats = self.summary, self.stats
+        summary.frames_in += 1
+        stats.received += 1
+        msg = cloud_from_cdr(data)
+        if msg is None:
+            try:
+                full = deserialize_message(data, PointCloud2)
+            except Exception as exc:  # rclpy raises assorted types on bad CDR
+                return self._drop('undecodable', f'cannot deserialize: {exc}', log_ns)
+            stamp = full.header.stamp
+            msg = _Cloud(stamp.sec, stamp.nanosec, full.header.frame_id, full.height,
+                         full.width, tuple(full.fields), full.is_bigendian, full.point_step,
+                         full.row_step, full.data)
+        stamp_ns = stamp_to_ns(msg)   # a _Cloud has the stamp's sec and nanosec
+        try:
+            start = time.perf_counter()
+            markers = markers_from_cloud(msg, self.model.n_markers)
+            est = self.pipe.step(stamp_to_sec(msg), markers)
+            ms = 1e3 * (time.perf_counter() - start)
+        except FrameError as exc:   # CloudFormatError included
+            return self._drop(frame_reason(exc), exc, stamp_ns)
+        except Exception as exc:    # as the node: a bug must not stop the stream
+            return self._drop('internal_error', repr(exc), stamp_ns)
+        enc = self.encoder
+        head = enc.header(stamp_ns, msg.frame_id)
+        out = [('/consistent/markers', enc.cloud(head, est.points)),
+               ('/consistent/velocities', enc.cloud(head, est.point_velocities)),
+               ('/consistent/accelerations', enc.cloud(head, est.point_accelerations)),
+               ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd)),
+               ('/joint_states', enc.joint_state(head, est.q, est.qd))]
+        summary.frames_out += 1
+        stats.published += 1
+        stats.frame(est, ms)
+        summary.not_converged += not est.converged
+        res, worst = float(est.residual), summary.worst_residual
+        # NaN (a failed projection) is the worst there is
+        if summary.worst_residual_stamp_ns is None or res > worst or (
+                math.isnan(res) and not math.isnan(worst)):
+            summary.worst_residual, summary.worst_residual_stamp_ns = res, stamp_ns
+        self._last = (stamp_ns, log_ns)
+        self._since += 1
+        if self._diag_ns is None:
+            self._diag_ns = stamp_ns
+        elif stamp_ns - self._diag_ns >= self.period_ns:
+            out.append(('/diagnostics', self._diagnostics(stamp_ns)))
+        return out
+
+    def _diagnostics(self, stamp_ns):
+        self._diag_ns, self._since = stamp_ns, 0
+        self.summary.diagnostics += 1
+        stats = self.stats.report(self.params['diagnostics_period'])
+        stats.update(model=self.model.name, method=self.params['method'])
+        msg = diagnostics_from_stats(stats, stamp_from_ns(stamp_ns), '/' + NODE_NAME,
+                                     self.input_topic)
+        return serialize_message(msg)
+
+    def finish(self):
+        """The closing /diagnostics (frames since the last one), as (topic, bytes, log ns)."""
+        if not self._since:
+            return []
+        stamp_ns, log_ns = self._last
+        return [('/diagnostics', self._diagnostics(stamp_ns), log_ns)]
+
+
+# -- fourbar ------------------------------------------------------------------------------
+def fourbar(out_path, noise, seed=0, duration=2.0, force=False, frame_id='world'):
+    """
+    Write the four-bar benchmark (METHOD.md section 6) as a bag.
+
+    ``/markers``: the corrupted markers P1, P2 (PointCloud2, float64, z = 0);
+    ``/truth/markers``, ``/truth/velocities``, ``/truth/accelerations`` (PointCloud2
+    in the layout of the consistent outputs) and ``/truth/coordinates``
+    (JointTrajectory of all coordinates). Frame k is stamped (and logged) at
+    ``round(t_k * 1e9)`` ns, ``t_k = 0.01 k`` s.
+
+    Parameters
+    ----------
+    out_path : str or Path
+    noise : str
+        One of ``kc_ros.benchmark.PATTERNS``.
+    seed : int
+        Seed of the corruption (the core study's ``seed``).
+    duration : float
+        Seconds; 2 s (201 frames) is the paper's trial.
+    force : bool
+        Overwrite an existing ``out_path``.
+
+    Returns
+    -------
+    int
+        Number of frames written.
+
+    """
+    if noise not in PATTERNS:
+        raise ParamError(f'noise: must be one of {", ".join(PATTERNS)}, got {noise!r}')
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ParamError(f'duration: must be a positive number of seconds, got {duration!r}')
+    writer = BagWriter(out_path, force=force)   # refuse an existing file before the work
+    with writer:
+        truth, markers = make_fourbar_trial(noise, seed=seed, duration=duration)
+        model = load_model(config_path('fourbar.yaml'))
+        encoder = FrameEncoder(model)
+        writer.add_topic(INPUT_TOPIC, CLOUD)
+        for topic, msg_type in TRUTH_TOPICS.items():
+            writer.add_topic(topic, msg_type)
+        n = truth.n_frames
+
+        def planar(a):   # (n, 2, 2) -> (n, 2, 3), z = 0
+            return np.concatenate([a, np.zeros(a.shape[:2] + (1,))], axis=2)
+
+        clouds = {INPUT_TOPIC: planar(markers), '/truth/markers': planar(truth.markers),
+                  '/truth/velocities': planar(truth.marker_velocities),
+                  '/truth/accelerations': planar(truth.marker_accelerations)}
+        for k in range(n):
+            ns = round(float(truth.t[k]) * NS_PER_S)
+            head = encoder.header(ns, frame_id)
+            for topic, values in clouds.items():
+                writer.write_serialized(topic, encoder.cloud(head, values[k]), ns, ns)
+            writer.write_serialized('/truth/coordinates', encoder.trajectory(
+                head, truth.q[k], truth.qd[k], truth.qdd[k]), ns, ns)
+    return n
+
+
+# -- score --------------------------------------------------------------------------------
+@dataclass
+class ScoreResult:
+    """
+    eta (%) of the consistent coordinates against the truth.
+
+    Attributes
+    ----------
+    names : tuple of str
+        Coordinate names.
+    eta : ndarray, shape (3, n_coords)
+        Rows q, qdot, qddot; NaN where the true signal is identically zero.
+    frames_scored : int
+        Frames matched by stamp, from index ``warmup`` of the estimates on.
+    warmup : int
+        Leading estimates not scored (the smoother start).
+    unmatched : int
+        Estimates (after the warm-up) with no truth at their stamp.
+    missing : int
+        Truth frames (after the first scored stamp) with no estimate.
+
+    """
+
+    path: str
+    names: tuple
+    eta: np.ndarray
+    frames_scored: int
+    warmup: int
+    unmatched: int
+    missing: int
+
+    def as_dict(self):
+        """JSON-ready: NaN as None."""
+        def num(x):
+            return None if not np.isfinite(x) else float(x)
+        return {'file': self.path, 'warmup': self.warmup, 'frames_scored': self.frames_scored,
+                'unmatched_estimates': self.unmatched, 'truth_without_estimate': self.missing,
+                'coordinates': list(self.names),
+                'eta_percent': {name: {'q': num(self.eta[0, i]), 'qdot': num(self.eta[1, i]),
+                                       'qddot': num(self.eta[2, i])}
+                                for i, name in enumerate(self.names)}}
+
+    def format(self):
+        """Text table."""
+        head = (f'{self.path}: eta (%) of /consistent/coordinates against /truth/coordinates, '
+                f'{self.frames_scored} frames matched by stamp, from frame index {self.warmup} '
+                f'on (the first {self.warmup} are the smoother start)')
+        notes = []
+        if self.unmatched:
+            notes.append(f'{self.unmatched} estimates without truth')
+        if self.missing:
+            notes.append(f'{self.missing} truth frames without estimate (dropped frames)')
+        rows = [(name, self.eta[:, i]) for i, name in enumerate(self.names)]
+        table = format_eta_table(rows, ['q', 'qdot', 'qddot'], 'coordinate')
+        return '\n'.join([head] + ([', '.join(notes)] if notes else []) + [table])
+
+
+def _trajectories(reader, topic):
+    """Dict stamp ns -> (q, qd, qdd) and the joint names of a JointTrajectory topic."""
+    out, names = {}, None
+    for _, msg, _, _ in reader.messages(topic):
+        ns = stamp_to_ns(msg.header.stamp)
+        try:
+            got = estimate_arrays_from_trajectory(msg)
+        except FrameError as exc:
+            raise BagError(f'{reader.path}: {topic} at stamp {ns / 1e9:.9f} s: {exc}') from exc
+        if names is None:
+            names = got[0]
+        elif got[0] != names:
+            raise BagError(f'{reader.path}: {topic} at stamp {ns / 1e9:.9f} s: joint names '
+                           f'{list(got[0])} differ from the first message {list(names)}')
+        out[ns] = got[1:]
+    return out, names
+
+
+def score(path, warmup=WARMUP):
+    """
+    Score a processed four-bar bag: eta per coordinate of q, qdot, qddot (eq. 13).
+
+    The estimates of ``/consistent/coordinates`` are sorted by stamp; from index
+    ``warmup`` on (the smoother start is left out, as in ``kc_ros.study``) each
+    is matched to the ``/truth/coordinates`` message of the same stamp.
+
+    Returns
+    -------
+    ScoreResult
+
+    """
+    reader = BagReader(path)
+    topics = reader.topics()
+    for topic, hint in (('/consistent/coordinates', 'run kc_bag process first'),
+                        ('/truth/coordinates', 'only kc_bag fourbar bags carry ground truth')):
+        if topic not in topics:
+            raise BagError(f'{path}: no topic {topic} ({hint})')
+    est, names = _trajectories(reader, '/consistent/coordinates')
+    truth, truth_names = _trajectories(reader, '/truth/coordinates')
+    if not est or not truth:
+        raise BagError(f'{path}: no messages on /consistent/coordinates or /truth/coordinates')
+    if set(truth_names) != set(names):
+        raise BagError(f'{path}: coordinates {list(names)} differ from the truth\'s '
+                       f'{list(truth_names)}')
+    order = [truth_names.index(n) for n in names]
+    stamps = sorted(est)[warmup:]
+    matched = [ns for ns in stamps if ns in truth]
+    if not matched:
+        raise BagError(f'{path}: no estimate after the first {warmup} has a truth message '
+                       'at its stamp')
+    true = [np.array([truth[ns][i][order] for ns in matched]) for i in range(3)]
+    got = [np.array([est[ns][i] for ns in matched]) for i in range(3)]
+    values = np.array([eta(true[i], got[i]) for i in range(3)])
+    missing = sum(1 for ns in truth if ns >= stamps[0] and ns not in est) if stamps else 0
+    return ScoreResult(str(path), tuple(names), values, len(matched), warmup,
+                       len(stamps) - len(matched), missing)
+
+
+# -- info ---------------------------------------------------------------------------------
+def info(path):
+    """
+    Describe a bag: header, duration, and per topic its type, count, rate and QoS.
+
+    Returns
+    -------
+    dict
+        ``BagReader.summary()`` plus ``path``, ``duration_s`` and ``topics``: topic ->
+        dict of ``type``, ``count``, ``rate_hz`` (messages per second over the bag's
+        duration), ``qos`` (reliability/durability of the first offer).
+
+    """
+    reader = BagReader(path)
+    out = reader.summary()
+    duration = (out['end_ns'] - out['start_ns']) / NS_PER_S
+    out.update(path=str(path), duration_s=duration, topics={})
+    for topic, t in sorted(reader.topics().items()):
+        rate = (t.message_count - 1) / duration if duration > 0 and t.message_count > 1 else None
+        qos = t.qos_profiles[0] if t.qos_profiles else {}
+        out['topics'][topic] = {'type': t.msg_type, 'count': t.message_count, 'rate_hz': rate,
+                                'qos': f"{qos.get('reliability', '?')}/"
+                                       f"{qos.get('durability', '?')}" if qos else '-'}
+    return out
+
+
+def format_info(d):
+    """Text of `info`, like ``ros2 bag info``."""
+    lines = [f"Files:       {d['path']}",
+             f"Profile:     {d['profile']} ({d['library']})",
+             f"Complete:    {'yes' if d['complete'] else 'NO: ' + str(d['error'])}",
+             f"Duration:    {d['duration_s']:.3f} s",
+             f"Start:       {d['start_ns'] / 1e9:.9f} s",
+             f"End:         {d['end_ns'] / 1e9:.9f} s",
+             f"Messages:    {d['message_count']}",
+             'Topics:']
+    width = max([len(t) for t in d['topics']] + [5])
+    type_width = max([len(v['type']) for v in d['topics'].values()] + [4])
+    lines.append(f"  {'topic':<{width}}  {'type':<{type_width}}  {'count':>8}  "
+                 f"{'rate (Hz)':>9}  qos")
+    for topic, v in d['topics'].items():
+        rate = '-' if v['rate_hz'] is None else f"{v['rate_hz']:.3f}"
+        lines.append(f"  {topic:<{width}}  {v['type']:<{type_width}}  {v['count']:>8}  "
+                     f"{rate:>9}  {v['qos']}")
+    return '\n'.join(lines)
+
+
+# -- import -------------------------------------------------------------------------------
+def import_mocap(src, out_path, model=None, frame_id='world', force=False, topic=INPUT_TOPIC):
+    """
+    Convert a TRC or C3D file to a bag of PointCloud2 markers.
+
+    Frame k is stamped at the file's time of that frame (``k / rate`` from its
+    first frame time), in metres, axes as in the file; a missing sample is a
+    point of NaN. With a model, only its markers, selected by name, in model
+    order; else every marker of the file in file order.
+
+    Parameters
+    ----------
+    src : str or Path
+        ``.trc`` or ``.c3d`` file.
+    out_path : str or Path
+    model : Model, str or Path, optional
+    frame_id : str
+    force : bool
+    topic : str
+
+    Returns
+    -------
+    MocapTrial
+        The trial as written (after selection).
+
+    """
+    trial = read_mocap(src)
+    if model is not None:
+        model = _model(model)
+        trial = trial.select(model.marker_names, source_label=f'model {model.source}')
+    stamps = np.round(trial.t * NS_PER_S).astype(np.int64)
+    if trial.n_frames and stamps[0] < 0:
+        raise BagError(f'{src}: the first frame is at {trial.t[0]} s; stamps must not be '
+                       'negative')
+    names = ','.join(trial.marker_names)
+    with BagWriter(out_path, force=force) as writer:
+        writer.add_topic(topic, CLOUD, metadata={'kc_ros.marker_names': names,
+                                                 'kc_ros.source': str(src)})
+        model_like = SimpleNamespace(n_points=trial.n_markers, coordinate_names=(),
+                                     angle_names=(), angle_index=())
+        encoder = FrameEncoder(model_like)
+        for k in range(trial.n_frames):
+            ns = int(stamps[k])
+            writer.write_serialized(topic, encoder.cloud(encoder.header(ns, frame_id),
+                                                         trial.markers[k]), ns, ns)
+    return trial
+
+
+# -- plot ---------------------------------------------------------------------------------
+def _unwrap(a):
+    """np.unwrap along axis 0 over the finite samples of each column (NaN kept)."""
+    out = np.array(a, dtype=float)
+    for j in range(out.shape[1]):
+        ok = np.isfinite(out[:, j])
+        out[ok, j] = np.unwrap(out[ok, j])
+    return out
+
+
+def raw_coordinates(model, markers):
+    """
+    Generalized coordinates from raw markers: marker coordinates and unwrapped raw angles.
+
+    Unmeasured points, and angles that need a missing or unmeasured point, are NaN.
+    For a model without unmeasured points and complete data this is
+    ``kc_ros.study.raw_coordinates``.
+
+    Parameters
+    ----------
+    model : Model
+    markers : ndarray, shape (n_frames, n_markers, 3)
+
+    Returns
+    -------
+    ndarray, shape (n_frames, n_coords)
+
+    """
+    dim, n = model.dimension, markers.shape[0]
+    Q = np.full((n, model.n_coords), np.nan)
+    Q[:, :model.n_markers * dim] = markers[:, :, :dim].reshape(n, -1)
+    cons = model.constraints
+    first = model.n_points * dim
+    if model.n_angles:
+        for k in range(n):
+            Q[k, first:] = cons.angle_values(Q[k])
+        Q[:, first:] = _unwrap(Q[:, first:])
+    return Q
+
+
+def segment_errors(model, points):
+    """
+    Distance error ``|p_i - p_j| - L`` of every distance of the model, per frame.
+
+    Parameters
+    ----------
+    model : Model
+    points : ndarray, shape (n_frames, n_points, 3)
+        Markers then unmeasured points (NaN where unknown).
+
+    Returns
+    -------
+    ndarray, shape (n_frames, n_dist)
+
+    """
+    dim = model.dimension
+    n = points.shape[0]
+    table = np.concatenate([points[:, :, :dim],
+                            np.broadcast_to(model.fixed[:, :dim], (n,) + model.fixed[:, :dim]
+                                            .shape)], axis=1)
+    a, b = model.pairs[:, 0], model.pairs[:, 1]
+    return np.linalg.norm(table[:, a] - table[:, b], axis=2) - model.lengths
+
+
+def _read_plot_data(reader, model, input_topic):
+    raw_t, raw = [], []
+    for _, msg, _, _ in reader.messages(input_topic):
+        try:
+            raw.append(markers_from_cloud(msg, model.n_markers))
+        except FrameError:
+            continue
+        raw_t.append(stamp_to_ns(msg.header.stamp))
+    est, names = _trajectories(reader, '/consistent/coordinates')
+    points = {}
+    for _, msg, _, _ in reader.messages('/consistent/markers'):
+        try:
+            points[stamp_to_ns(msg.header.stamp)] = markers_from_cloud(msg, model.n_points)
+        except FrameError:
+            continue
+    return np.array(raw_t), np.array(raw).reshape(len(raw), model.n_markers, 3), est, names, \
+        points
+
+
+def plot(path, coordinates, out_png, model=None, params=None, input_topic=INPUT_TOPIC):
+    """
+    Plot raw against consistent (and true) kinematics of chosen coordinates, and segment errors.
+
+    One row per coordinate with its position, velocity and acceleration: raw
+    (marker coordinates and angles from the raw markers; derivatives by
+    central differences), consistent (``/consistent/coordinates``) and, if the
+    bag has it, the truth. A last row: for each distance of the model
+    (``model.pairs``) the error ``|p_i - p_j| - L`` of the raw markers and of
+    ``/consistent/markers`` over time.
+
+    Parameters
+    ----------
+    path : str or Path
+        A processed bag.
+    coordinates : sequence of str
+        Names from ``model.coordinate_names``.
+    out_png : str or Path
+    model : Model, str or Path, optional
+        The model the bag was processed with; else the ``model`` of ``params``.
+    params : Params, str or Path, optional
+
+    Returns
+    -------
+    Path
+        The figure written.
+
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    from matplotlib import pyplot as plt
+
+    model = _model(model, params)
+    reader = BagReader(path)
+    topics = reader.topics()
+    for topic in (input_topic, '/consistent/coordinates', '/consistent/markers'):
+        if topic not in topics:
+            raise BagError(f'{path}: no topic {topic}'
+                           + (' (run kc_bag process first)' if topic != input_topic else ''))
+    all_names = tuple(model.coordinate_names)
+    unknown = [c for c in coordinates if c not in all_names]
+    if not coordinates or unknown:
+        raise ParamError(f'coordinates: {unknown or "none given"}; the model {model.source} has '
+                         f'{list(all_names)}')
+    raw_ns, raw, est, names, points = _read_plot_data(reader, model, input_topic)
+    if tuple(names) != all_names:
+        raise BagError(f'{path}: /consistent/coordinates has {list(names)}, the model '
+                       f'{model.source} has {list(all_names)}; give the model used')
+    if len(raw_ns) < 4:
+        raise BagError(f'{path}: {input_topic} has {len(raw_ns)} usable frames; need 4')
+    raw_t = raw_ns / NS_PER_S
+    Q = raw_coordinates(model, raw)
+    QD, QDD = central_differences(raw_t, Q)
+    est_ns = np.array(sorted(est))
+    est_t = est_ns / NS_PER_S
+    E = [np.array([est[ns][i] for ns in est_ns]) for i in range(3)]
+    truth = None
+    if '/truth/coordinates' in topics:
+        tr, tr_names = _trajectories(reader, '/truth/coordinates')
+        if set(tr_names) == set(all_names):
+            order = [tr_names.index(n) for n in all_names]
+            tr_ns = np.array(sorted(tr))
+            truth = (tr_ns / NS_PER_S, [np.array([tr[ns][i][order] for ns in tr_ns])
+                                        for i in range(3)])
+
+    rows = len(coordinates) + 1
+    fig, axes = plt.subplots(rows, 3, figsize=(15, 2.6 * rows), squeeze=False)
+    units = ('', '/s', '/s$^2$')
+    for r, name in enumerate(coordinates):
+        j = all_names.index(name)
+        unit = 'rad' if j >= model.n_points * model.dimension else 'm'
+        for c, (label, raw_v) in enumerate(zip(('position', 'velocity', 'acceleration'),
+                                               (Q, QD, QDD))):
+            ax = axes[r, c]
+            ax.plot(raw_t, raw_v[:, j], color='0.6', lw=0.8, label='raw')
+            if truth is not None:
+                ax.plot(truth[0], truth[1][c][:, j], color='k', lw=1.0, ls='--', label='truth')
+            ax.plot(est_t, E[c][:, j], color='C0', lw=1.2, label='consistent')
+            ax.set_title(f'{name} {label}', fontsize=9)
+            ax.set_ylabel(f'{unit}{units[c]}')
+            ax.grid(alpha=0.3)
+            if r == 0 and c == 0:
+                ax.legend(fontsize=8)
+    gs = axes[-1, 0].get_gridspec()
+    for ax in axes[-1]:
+        ax.remove()
+    ax = fig.add_subplot(gs[-1, :])
+    raw_points = np.full((len(raw), model.n_points, 3), np.nan)
+    raw_points[:, :model.n_markers] = raw
+    raw_err = segment_errors(model, raw_points)
+    p_ns = np.array(sorted(points))
+    con = np.array([points[ns] for ns in p_ns]).reshape(len(p_ns), model.n_points, 3)
+    con_err = segment_errors(model, con)
+    all_pts = model.point_names + model.fixed_names
+    labels = [f'{all_pts[a]}-{all_pts[b]}' for a, b in model.pairs]
+
+    def peak(e):
+        return np.nanmax(np.abs(e)) if np.isfinite(e).any() else float('nan')
+
+    if len(labels) <= 8:
+        for k, label in enumerate(labels):
+            ax.plot(raw_t, raw_err[:, k], color=f'C{k}', lw=0.8, alpha=0.6,
+                    label=f'{label} raw (max {peak(raw_err[:, k]):.3g} m)')
+            ax.plot(p_ns / NS_PER_S, con_err[:, k], color=f'C{k}', lw=1.4, ls='--',
+                    label=f'{label} consistent (max {peak(con_err[:, k]):.2g} m)')
+    else:
+        for err, ls, what in ((raw_err, '-', 'raw'), (con_err, '--', 'consistent')):
+            t = raw_t if what == 'raw' else p_ns / NS_PER_S
+            with np.errstate(all='ignore'):
+                worst = np.nanmax(np.abs(err), axis=1) if err.size else err
+            ax.plot(t, worst, ls=ls, label=f'{what}: max over {len(labels)} distances '
+                                           f'(max {peak(err):.3g} m)')
+    ax.set_title('constraint violation |p_i - p_j| - L per segment, raw vs consistent',
+                 fontsize=9)
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel('m')
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.suptitle(f'{Path(path).name}: raw vs consistent ({model.name})', fontsize=11)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    try:
+        fig.savefig(out_png, dpi=90)
+    except OSError as exc:
+        raise BagError(f'{out_png}: cannot write: {exc.strerror or exc}') from exc
+    finally:
+        plt.close(fig)
+    return out_png
+
+
+def json_text(obj):
+    """JSON with NaN and infinities as null."""
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+    return json.dumps(clean(obj), indent=2)
+
+
+__all__ = ['FrameEncoder', 'fourbar', 'format_info', 'import_mocap', 'info', 'plot', 'process',
+           'ProcessSummary', 'raw_coordinates', 'score', 'ScoreResult', 'segment_errors']

@@ -12,14 +12,30 @@ from dataclasses import dataclass, field
 import math
 import os
 from pathlib import Path
+import re
 import sys
 from types import MappingProxyType
 
 import yaml
 
+
 from kc_ros.errors import ParamError
 from kc_ros.projector import METHODS
 from kc_ros.smoother import check_newmark, newmark_from_cutoff
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 loader that also reads exponents without a sign (1.0e6) as floats, as ROS does."""
+
+
+_Loader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$''', re.X),
+    list('-+0123456789.'))
 
 # name: (default, description with units)
 SPEC = {
@@ -127,8 +143,10 @@ def validate(values, source='<parameters>'):
                          f'got {out["smoother.cutoff_hz"]!r}')
     try:
         if out['smoother.cutoff_hz'] > 0:
-            # The step size is only known from the stream; check the map at 100 Hz.
-            newmark_from_cutoff(out['smoother.cutoff_hz'], out['smoother.damping'], 0.01)
+            # The step size is only known from the stream (a cut-off above its Nyquist
+            # frequency drops frames with that reason); check the map well below Nyquist.
+            newmark_from_cutoff(out['smoother.cutoff_hz'], out['smoother.damping'],
+                                0.1 / out['smoother.cutoff_hz'])
         else:
             if not 0 < out['smoother.damping'] <= 1:
                 raise ParamError(f'smoother.damping: must be in (0, 1], '
@@ -166,7 +184,7 @@ def load_params(path=None, overrides=None):
         source = str(path)
         base = path.resolve().parent
         try:
-            data = yaml.safe_load(path.read_text())
+            data = yaml.load(path.read_text(), Loader=_Loader)
         except OSError as exc:
             raise ParamError(f'{path}: cannot read parameters file ({exc.strerror or exc})') \
                 from None

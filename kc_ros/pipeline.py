@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from kc_ros.errors import FrameError, ModelError
+from kc_ros.errors import FrameError, ModelError, ParamError
 from kc_ros.model import point_table
 from kc_ros.params import load_params
 from kc_ros.projector import angle_function, Projector
@@ -84,6 +84,15 @@ class Estimate:
     converged: bool
     point_status: np.ndarray
     restarted: bool
+
+
+def _rigid_map(ref, cur, point):
+    """Map `point` by the rigid motion that best takes the markers `ref` to `cur` (Kabsch)."""
+    ca, cb = ref.mean(axis=0), cur.mean(axis=0)
+    u, _, vt = np.linalg.svd((cur - cb).T @ (ref - ca))
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    R = u @ np.diag([1.0, 1.0, d]) @ vt
+    return cb + R @ (point - ca)
 
 
 def _wrap(x):
@@ -185,7 +194,7 @@ class Pipeline:
 
         """
         t, m = self.check_frame(t, markers)
-        model, cons, dim = self.model, self._cons, self.model.dimension
+        model, dim = self.model, self.model.dimension
         X = m[:, :dim]
         seen = np.isfinite(X).all(axis=1)
         if weights is not None:
@@ -229,7 +238,10 @@ class Pipeline:
         if restart:
             self.smoother.reset()
             self._lam = None
-        v, a = self.smoother.step(h, q_in)
+        try:
+            v, a = self.smoother.step(h, q_in)
+        except ParamError as exc:      # e.g. a cut-off above this frame interval's Nyquist
+            raise FrameError(str(exc)) from None
         proj = self.projector.project(q_in if self.projector.method != 'raw' else
                                       np.where(measured, q_in, np.nan),
                                       v.copy(), a.copy(), w, q_start=q_in)
@@ -260,6 +272,13 @@ class Pipeline:
         guess = q_star.copy()
         P = point_table(model, np.where(np.isnan(q_star[:self._marker_cols]), np.nan,
                                         q_star[:self._marker_cols]).reshape(1, -1, dim))[0]
+        index = {n: i for i, n in enumerate(model.point_names)}
+        for pname, (names, ref, point) in model.templates.items():
+            i = index[pname]
+            cur = np.array([P[index[n]] for n in names])
+            ok = np.isfinite(cur).all(axis=1)
+            if ok.sum() >= 3 and not np.isfinite(P[i]).all():
+                P[i] = _rigid_map(ref[ok], cur[ok], point)
         known = np.isfinite(P).all(axis=1)
         rng = np.random.default_rng(0)
         for _ in range(3):     # neighbours of neighbours for chains of unknown points

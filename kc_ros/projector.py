@@ -32,7 +32,6 @@ determine the coordinate; such a coordinate is reported as unrecoverable.
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 METHODS = ('kcp', 'kc', 'raw')
 _EPS_WEIGHT = 1e-3     # damping of weight-0 coordinates (in the matrix only: no bias)
@@ -148,47 +147,80 @@ class Projector:
         if self._kernel is not None:
             return self._kcp_compiled(q_star, qd_star, qdd_star, weights, q_start, lam)
         cons, alpha = self.cons, self.alpha
+        nd, na, n = cons.n_dist, cons.n_angles, cons.n_coords
         w = np.asarray(weights, float)
         zero = w <= 0.0
         w_eff = np.where(zero, _EPS_WEIGHT, w)
-        q = np.array(q_star if q_start is None else q_start, float)
         w_meas = np.where(zero, 0.0, w)
         target = w_meas * np.where(zero, 0.0, q_star)
-        eps = np.where(zero, _EPS_WEIGHT, 0.0)
+        # Angles without a raw value are dependent: theta = phi(points), their equation
+        # dropped from the projection (it constrains nothing while theta is free).
+        dep = zero[n - na:]
+        rows = np.concatenate((np.ones(nd, bool), ~dep))
+        q = np.array(q_star if q_start is None else q_start, float)
         lam = np.zeros(cons.n_constraints) if lam is None else np.array(lam, float)
+
+        def set_dependent(q):
+            th = q[n - na:]
+            q[n - na:] = np.where(dep, th + _wrap(cons.angle_values(q) - th), th)
+
+        def masked(q):
+            phi, J = cons.evaluate(q)
+            return phi * rows, J * rows[:, None]
+
+        def merit(q, phi, lam):
+            return (0.5 * np.sum(w_meas * (q - np.where(zero, q, q_star)) ** 2)
+                    + phi @ (lam + 0.5 * alpha * phi))
+
         converged = False
         iterations = 0
-        phi, J = cons.evaluate(q)
+        set_dependent(q)
+        phi, J = masked(q)
         for iterations in range(1, self.max_iterations + 1):
-            M = J.T @ J
-            M *= alpha
-            M.flat[::M.shape[0] + 1] += w_eff
+            M = alpha * (J.T @ J) + np.diag(w_eff)
             rhs = target - w_meas * q - J.T @ (alpha * phi + lam)         # eq. (10)
             dq = np.linalg.solve(M, rhs)
-            q += dq
-            phi, J = cons.evaluate(q)
+            # Backtracking on the augmented Lagrangian (see _kernels.kcp).
+            f0 = merit(q, phi, lam)
+            step = 1.0
+            q_try = q + dq
+            for _ in range(8 if np.abs(dq).max() > 1e4 * self.dq_tol else 0):
+                q_try = q + step * dq
+                if merit(q_try, cons.phi(q_try) * rows, lam) <= f0:
+                    break
+                step *= 0.5
+            q, dq = q_try, dq * step
+            set_dependent(q)
+            phi, J = masked(q)
             lam += alpha * phi                                              # lambda += alpha Phi
-            if (np.abs(dq).max() <= self.dq_tol and np.abs(phi).max() <= self.phi_tol):
+            if (np.abs(dq).max(initial=0) <= self.dq_tol
+                    and np.abs(phi).max(initial=0) <= self.phi_tol):
                 converged = True
                 break
         if not np.all(np.isfinite(q)):
             converged = False
-        M = J.T @ J
-        M *= alpha
-        M.flat[::M.shape[0] + 1] += w_eff
-        try:
-            L = cho_factor(M, check_finite=False)
-        except np.linalg.LinAlgError:
-            L = None
-        wv = np.where(zero, 0.0, w) * np.nan_to_num(qd_star)
-        qd = self._refined_solve(L, M, J, wv, np.zeros(cons.n_constraints), eps)       # eq. (11)
+        M = alpha * (J.T @ J) + np.diag(w_eff)
+        phi_full, J_full = cons.evaluate(q)
+        zeros = np.zeros(cons.n_constraints)
+        xv = np.where(zero, 0.0, np.nan_to_num(qd_star))
+        qd = self._refined_solve(M, J, w_meas, xv, zeros)                  # eq. (11)
+        self._dependent_rates(J_full, qd, zeros, dep)
         conv = cons.convective(q, qd)
-        wa = np.where(zero, 0.0, w) * np.nan_to_num(qdd_star)
-        qdd = self._refined_solve(L, M, J, wa, conv, eps)                               # eq. (12)
-        free = self._free(J, zero)
-        return Projection(q, qd, qdd, lam, float(np.linalg.norm(phi)),
-                          float(np.linalg.norm(J @ qd)),
-                          float(np.linalg.norm(J @ qdd + conv)), iterations, converged, free)
+        xa = np.where(zero, 0.0, np.nan_to_num(qdd_star))
+        qdd = self._refined_solve(M, J, w_meas, xa, conv * rows)           # eq. (12)
+        self._dependent_rates(J_full, qdd, conv, dep)
+        free = self._free(J_full, zero)
+        return Projection(q, qd, qdd, lam, float(np.linalg.norm(phi_full)),
+                          float(np.linalg.norm(J_full @ qd)),
+                          float(np.linalg.norm(J_full @ qdd + conv)), iterations, converged, free)
+
+    def _dependent_rates(self, J, x, c, dep):
+        """theta' of dependent angles from their own equation: g_theta theta' = -(g_p p' + c)."""
+        nd, n, na = self.cons.n_dist, self.cons.n_coords, self.cons.n_angles
+        for j in np.flatnonzero(dep):
+            row, col = nd + j, n - na + j
+            x[col] = 0.0
+            x[col] = -(J[row] @ x + c[row]) / J[row, col]
 
     def _kcp_compiled(self, q_star, qd_star, qdd_star, weights, q_start, lam):
         n, m = self.cons.n_coords, self.cons.n_constraints
@@ -208,14 +240,13 @@ class Projector:
         conv = conv and bool(np.isfinite(q).all())
         return Projection(q, qd, qdd, lam, res, vres, ares, it, conv, self._free(J, w <= 0))
 
-    def _refined_solve(self, L, M, J, b, c, eps):
-        """Solve min (x - x*)^T W (x - x*) s.t. J x + c = 0, with b = W x*."""
+    def _refined_solve(self, M, J, w, x_star, c):
+        """min (x - x*)^T W (x - x*) s.t. J x + c = 0, in correction form (see _kernels)."""
         alpha = self.alpha
         sigma = np.zeros(J.shape[0])
-        x = np.zeros(J.shape[1])
+        x = np.array(x_star, float)
         for _ in range(self.refinements + 1):
-            rhs = b + eps * x - J.T @ (alpha * c + sigma)
-            x = _chol_solve(L, M, rhs)
+            x -= np.linalg.solve(M, w * (x - x_star) + J.T @ (sigma + alpha * (J @ x + c)))
             sigma += alpha * (J @ x + c)
         return x
 
@@ -292,6 +323,10 @@ class Projector:
                           ~np.isfinite(q))
 
 
+def _wrap(x):
+    return (x + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def _compiled_kcp():
     """The numba kernel of KCP, or None where numba is not installed."""
     try:
@@ -319,9 +354,3 @@ def angle_function(model, compiled=True):
                 return out
             return f
     return cons.angle_values
-
-
-def _chol_solve(L, M, b):
-    if L is None:
-        return np.linalg.solve(M, b)
-    return cho_solve(L, b, check_finite=False)

@@ -80,6 +80,9 @@ def newmark_from_cutoff(cutoff_hz, damping, h):
                          f'outside the stability region of eq. (4)), got {damping!r}')
     if not h > 0:
         raise ParamError(f'smoother: step size must be > 0, got {h!r}')
+    if cutoff_hz * h >= 0.5:
+        raise ParamError(f'smoother.cutoff_hz: {cutoff_hz} Hz is too high for a step of {h} s '
+                         f'(Nyquist: {0.5 / h:g} Hz); lower the cut-off')
     w = 2.0 * math.pi * cutoff_hz
     r = math.exp(-damping * w * h)
     wd = w * math.sqrt(max(0.0, 1.0 - damping ** 2))
@@ -134,7 +137,7 @@ class NewmarkSmoother:
         self.cutoff_hz = float(cutoff_hz)
         self.damping = float(damping)
         if self.cutoff_hz > 0:
-            newmark_from_cutoff(self.cutoff_hz, self.damping, 0.01)  # validate early
+            newmark_from_cutoff(self.cutoff_hz, self.damping, 0.1 / self.cutoff_hz)  # validate
         else:
             check_newmark(gamma, beta)
         self.gamma, self.beta = float(gamma), float(beta)

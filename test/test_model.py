@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 import yaml
 
 from kc_ros import calibrate, load_model, ModelError, Pipeline
-from kc_ros.model import model_from_dict, point_table
+from kc_ros.model import model_dict, model_from_dict, point_table, save_model
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 FOURBAR = CONFIG / 'fourbar.yaml'
@@ -257,11 +257,12 @@ def test_bad_model_refused(tmp_path, fourbar_dict, change, key, problem):
 POINT_RULES = [
     ({'between': ['P1', 'P2'], 'colour': 1}, 'points.J.colour', 'unknown key'),
     ({'at': 0.5}, 'points.J.at', 'needs `between`'),
-    ({'between': ['P1', 'K']}, 'points.J.between', "'K' is not a marker or fixed point"),
+    ({'between': ['P1', 'K']}, 'points.J.between',
+     r"unknown point 'K' \(rules may name markers, fixed points"),
     ({'between': ['P1', 'P2', 'A']}, 'points.J.between', 'must name exactly two points'),
-    ({'between': ['P1', 'P2'], 'at': 'half'}, 'points.J.at', 'must be a finite number'),
-    ({'mean': ['P1', 'K']}, 'points.J.mean', "'K' is not a marker or fixed point"),
-    ({'mean': []}, 'points.J.mean', 'must not be empty'),
+    ({'between': ['P1', 'P2'], 'at': 'half'}, 'points.J.at', "must be a number, got 'half'"),
+    ({'mean': ['P1', 'K']}, 'points.J.mean', "unknown point 'K'"),
+    ({'mean': []}, 'points.J.mean', r'must be a list of at least 1 point name\(s\), got \[\]'),
     ([1, 2], 'points.J', 'must be a mapping, got list'),
 ]
 
@@ -328,8 +329,6 @@ def test_dict_errors_name_the_source(fourbar_dict):
         load_model(fourbar_dict, source='arm.yaml')
 
 
-@pytest.mark.xfail(strict=True, reason='BUG: dimension 2.0 (a float in YAML) passes the '
-                   'dimension check and then raises TypeError instead of ModelError')
 def test_float_dimension_is_refused_or_accepted(fourbar_dict):
     fourbar_dict['dimension'] = 2.0
     try:
@@ -363,6 +362,21 @@ def expected_distances(model, markers):
                             for a, b in model.pairs])
 
 
+def embedding_residual(model, lengths, body):
+    """How far a body's distances are from those of any rigid 3D shape (classical MDS)."""
+    names = model.point_names + model.fixed_names
+    members = list(model.bodies[body])
+    n = len(members)
+    D2 = np.zeros((n, n))
+    for k, (a, b) in enumerate(model.pairs):
+        if model.pair_sources[k] == body:
+            i, j = members.index(names[a]), members.index(names[b])
+            D2[i, j] = D2[j, i] = lengths[k] ** 2
+    C = np.eye(n) - 1.0 / n
+    eig = np.sort(np.linalg.eigvalsh(-0.5 * C @ D2 @ C))[::-1]
+    return max(abs(eig[3:]).max(), max(0.0, -eig[:3].min())) / eig[0]
+
+
 def test_calibrate_rigid_cluster_with_noise():
     rng = np.random.default_rng(7)
     model = model_from_dict(cluster_dict())
@@ -370,8 +384,12 @@ def test_calibrate_rigid_cluster_with_noise():
     calibrated, spread = calibrate(model, markers)
     d = expected_distances(model, markers)
     open_ = np.isnan(model.lengths)
-    np.testing.assert_allclose(calibrated.lengths[open_], np.median(d, axis=0)[open_],
-                               rtol=1e-12)
+    body = np.array([s == 'seg' for s in model.pair_sources])
+    # the open link is the median of its distance; the body's distances are those of one
+    # rigid shape (embeddable in 3D), close to the distance-by-distance medians
+    assert calibrated.lengths[0] == pytest.approx(np.median(d[:, 0]), rel=1e-12)
+    assert embedding_residual(model, calibrated.lengths, 'seg') < 1e-10
+    np.testing.assert_allclose(calibrated.lengths[body], np.median(d, axis=0)[body], atol=3e-4)
     assert calibrated.lengths[1] == 0.3                  # a known length is kept
     np.testing.assert_allclose(spread[open_], np.std(d, axis=0)[open_], rtol=1e-10)
     # the medians are near the true rigid distances (noise 1 mm)
@@ -413,8 +431,11 @@ def test_calibrate_ignores_missing_samples():
     d = expected_distances(model, markers)
     assert np.isnan(d).any(axis=0)[2:].any()
     open_ = np.isnan(model.lengths)
-    np.testing.assert_allclose(calibrated.lengths[open_], np.nanmedian(d, axis=0)[open_],
-                               rtol=1e-12)
+    body = np.array([s == 'seg' for s in model.pair_sources])
+    assert not np.isnan(calibrated.lengths).any()
+    assert embedding_residual(model, calibrated.lengths, 'seg') < 1e-10
+    np.testing.assert_allclose(calibrated.lengths[body], np.nanmedian(d, axis=0)[body],
+                               atol=3e-4)
     np.testing.assert_allclose(spread[open_], np.nanstd(d, axis=0)[open_], rtol=1e-10)
 
 
@@ -455,14 +476,16 @@ def test_calibrate_planar_body_from_2d_arrays():
     np.testing.assert_array_equal(calibrated3.lengths, calibrated.lengths)
 
 
-@pytest.mark.xfail(strict=True, reason='BUG: calibrate() documents the spread as 0 for known '
-                   'lengths but returns the measured SD of every distance')
-def test_calibrate_spread_is_zero_for_known_lengths():
+def test_calibrate_spread_is_measured_for_known_lengths_too():
+    # the spread says how rigid the trial was, for every distance (documented)
     rng = np.random.default_rng(7)
     model = model_from_dict(cluster_dict())
-    _, spread = calibrate(model, rigid_frames(rng, 50, sigma=1e-3))
-    assert model.lengths[1] == 0.3
-    assert spread[1] == 0.0
+    frames = rigid_frames(rng, 50, sigma=1e-3)
+    calibrated, spread = calibrate(model, frames)
+    a, b = model.pairs[1]
+    d = np.linalg.norm(frames[:, a] - frames[:, b], axis=1)
+    assert calibrated.lengths[1] == model.lengths[1] == 0.3
+    assert spread[1] == pytest.approx(np.std(d), rel=1e-12)
 
 
 def test_with_lengths_refuses_non_positive():
@@ -499,3 +522,75 @@ def test_pipeline_refuses_uncalibrated_model():
     with pytest.raises(ModelError, match=re.escape('<dict>: the model has open lengths')
                        + '.*calibrate it first'):
         Pipeline(model)
+
+
+# -- the calibration section and save_model --------------------------------------------------
+def assert_same_model(a, b):
+    for f in ('name', 'dimension', 'coordinate_names', 'point_names', 'fixed_names',
+              'angle_names', 'driver_names', 'pair_sources', 'angle_points', 'point_rules',
+              'bodies'):
+        assert getattr(a, f) == getattr(b, f), f
+    for f in ('pairs', 'lengths', 'fixed', 'weights'):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+
+
+def test_save_model_round_trip(tmp_path):
+    rng = np.random.default_rng(8)
+    data = cluster_dict()
+    data['angles'] = {'tilt': {'vector': ['M1', 'M2'], 'reference': ['O', 'M3'],
+                               'axis': ['M1', 'M4']}}
+    data['drivers'] = ['tilt']
+    data['weights'] = {'M2': 0.5, 'tilt': 2.0}
+    model = model_from_dict(data)
+    calibrated, spread = calibrate(model, rigid_frames(rng, 40, sigma=1e-3))
+    path = tmp_path / 'saved.yaml'
+    save_model(calibrated, path, spread)
+    loaded = load_model(path)
+    assert not loaded.needs_calibration
+    assert_same_model(loaded, calibrated)
+    saved = yaml.safe_load(path.read_text())
+    assert len(saved['calibration']['distances']) == 10      # the body pairs
+    np.testing.assert_array_equal(saved['calibration']['spread'], spread)
+    # the shipped four-bar survives the trip too, without a spread
+    fourbar = load_model(FOURBAR)
+    save_model(fourbar, path)
+    assert_same_model(load_model(path), fourbar)
+    assert_same_model(model_from_dict(model_dict(fourbar)), fourbar)
+
+
+def test_calibration_section_fills_open_lengths_only():
+    data = cluster_dict()
+    data['calibration'] = {'distances': [['M1', 'M2', 0.5], ['M3', 'M4', 0.25],
+                                         ['J', 'M2', 0.125]]}
+    model = model_from_dict(data)
+    names = model.point_names + model.fixed_names
+    pairs = [frozenset((names[a], names[b])) for a, b in model.pairs]
+    lengths = dict(zip(pairs, model.lengths))
+    assert lengths[frozenset(('M3', 'M4'))] == 0.25
+    assert lengths[frozenset(('M2', 'J'))] == 0.125
+    assert model.lengths[1] == 0.3                    # the link's own length is kept
+    assert model.needs_calibration                    # other pairs are still open
+
+
+CALIBRATION_ERRORS = [
+    ({'colour': 1}, 'calibration.colour', r'unknown key \(valid: distances, spread, templates\)'),
+    ([1], 'calibration', 'must be a mapping, got list'),
+    ({'distances': [['M1', 'M2']]}, 'calibration.distances[0]', r'must be \[a, b, length\]'),
+    ({'distances': [['M1', 'M3', 0.1], ['M1', 'Q', 0.1]]}, 'calibration.distances[1]',
+     "unknown point 'Q'"),
+    ({'distances': [['M1', 'M3', -1.0]]}, 'calibration.distances[0]',
+     'length must be positive, got -1.0'),
+    ({'distances': [['M1', 'M3', 'far']]}, 'calibration.distances[0]',
+     "must be a finite number, got 'far'"),
+    ({'distances': [['M2', 'O', 0.2]]}, 'calibration.distances[0]',
+     'M2-O is not a link or body pair'),
+]
+
+
+@pytest.mark.parametrize('section, key, problem', CALIBRATION_ERRORS)
+def test_bad_calibration_section_refused(tmp_path, section, key, problem):
+    data = cluster_dict()
+    data['calibration'] = section
+    path = write(tmp_path, data)
+    with pytest.raises(ModelError, match=re.escape(f'{path}: {key}: ') + problem):
+        load_model(path)

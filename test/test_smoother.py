@@ -15,6 +15,7 @@ import pytest
 from kc_ros import ParamError
 from kc_ros.smoother import (
     check_newmark, cutoff_from_newmark, newmark_from_cutoff, newmark_poles, NewmarkSmoother,
+    WARMUP,
 )
 
 H = 0.01
@@ -108,6 +109,7 @@ def test_documented_initial_state():
     np.testing.assert_allclose(a, a2, rtol=1e-14)
     np.testing.assert_allclose(v, v2, rtol=1e-14)
     assert s.samples == 3
+    assert WARMUP == 2                # the first two outputs are the start, not the filter
     ref_v, ref_a = reference_recursion(t, q[:, 1], gamma, beta)
     V, A = NewmarkSmoother(2, gamma, beta).batch(t, q)
     np.testing.assert_allclose(V[:, 1], ref_v, rtol=1e-14, atol=1e-14)
@@ -254,10 +256,6 @@ def test_cutoff_map_refusals():
         NewmarkSmoother(2, cutoff_hz=2.0, damping=1.5)
 
 
-@pytest.mark.xfail(strict=True, reason='BUG: newmark_from_cutoff never refuses a cut-off that '
-                   'is too high: its check gamma < 1/2 cannot trigger (gamma - 1/2 = '
-                   '(1 - r^2) / |1 - z|^2 >= 0), so cut-offs above Nyquist are accepted and '
-                   'alias to another filter')
 @pytest.mark.parametrize('cutoff', [60.0, 100.0])
 def test_cutoff_above_nyquist_is_refused(cutoff):
     with pytest.raises(ParamError, match=r'smoother\.cutoff_hz: .* too high'):
