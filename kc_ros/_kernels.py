@@ -320,6 +320,22 @@ def _mask_rows(phi, J, nd, dep):
 
 
 @njit(cache=True)
+def _add_distance_hessian(M, mu, pairs, dim, n_pts):
+    """M += sum_k mu_k Hess(|p_i - p_j|^2) = 2 mu_k [[I, -I], [-I, I]] over the distances."""
+    for k in range(pairs.shape[0]):
+        i, j = pairs[k, 0], pairs[k, 1]
+        v = 2.0 * mu[k]
+        for c in range(dim):
+            if i < n_pts:
+                M[i * dim + c, i * dim + c] += v
+            if j < n_pts:
+                M[j * dim + c, j * dim + c] += v
+            if i < n_pts and j < n_pts:
+                M[i * dim + c, j * dim + c] -= v
+                M[j * dim + c, i * dim + c] -= v
+
+
+@njit(cache=True)
 def _mask_rows_phi(phi, nd, dep):
     for j in range(dep.size):
         if dep[j]:
@@ -399,6 +415,7 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
     q = q_start.copy()
     lam = lam.copy()
     phi = np.zeros(m)
+    phi_try = np.zeros(m)
     ang = np.empty(na)
     J = np.zeros((m, n))
     M = np.empty((n, n))
@@ -413,12 +430,27 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
         iterations = it + 1
         _normal_matrix(J, w_eff, alpha, M)
         # eq. (10); weight-0 coordinates feel eps only in the matrix (a damping, no bias)
-        rhs = target - w_meas * q - J.T @ (alpha * phi + lam)
-        _cholesky(M, L)
+        mu = alpha * phi + lam
+        rhs = target - w_meas * q - J.T @ mu
+        newton = False
+        if it > 0:
+            # Add the curvature of the distance constraints, sum lambda_k Hess(Phi_k):
+            # with it and the multiplier update below this is a (penalty-regularised) SQP
+            # step. Gauss-Newton alone converges only linearly, and not at all on bodies
+            # that deform by millimetres (a foot at heel strike). Where the matrix is not
+            # positive definite (far from the solution) the step stays Gauss-Newton.
+            _add_distance_hessian(M, lam, pairs, dim, n_pts)
+            try:
+                _cholesky(M, L)
+                newton = True
+            except Exception:
+                _normal_matrix(J, w_eff, alpha, M)
+        if not newton:
+            _cholesky(M, L)
         _chol_solve(L, rhs, dq)
-        # Backtracking on the augmented Lagrangian (the Gauss-Newton step is a descent
-        # direction of it): without it, large residuals (a non-rigid foot, a spike) make
-        # the iteration oscillate and diverge.
+        # Backtracking on the augmented Lagrangian (the step is a descent direction of it):
+        # without it, large residuals (a deforming body, a spike) make the iteration
+        # oscillate and diverge.
         f0 = _merit(q, q_star, w_meas, phi, lam, alpha)
         step = 1.0
         q_try = q + dq
@@ -426,17 +458,20 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
         tries = 8 if np.max(np.abs(dq)) > 1e4 * dq_tol else 0
         for _ in range(tries):
             q_try = q + step * dq
-            evaluate(q_try, dim, n_pts, pairs, L2, angp, const, phi, J, False)
-            _mask_rows_phi(phi, nd, dep)
-            if _merit(q_try, q_star, w_meas, phi, lam, alpha) <= f0:
+            evaluate(q_try, dim, n_pts, pairs, L2, angp, const, phi_try, J, False)
+            _mask_rows_phi(phi_try, nd, dep)
+            if _merit(q_try, q_star, w_meas, phi_try, lam, alpha) <= f0:
                 break
             step *= 0.5
-        q[:] = q_try
         dq *= step
+        if newton:
+            lam += alpha * (phi + J @ dq)                 # lambda += alpha Phi, linearised (SQP)
+        q[:] = q + dq
         _set_dependent(q, dim, n_pts, angp, const, dep, ang)
         evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
         _mask_rows(phi, J, nd, dep)
-        lam += alpha * phi                                # lambda += alpha Phi
+        if not newton:
+            lam += alpha * phi                            # lambda += alpha Phi
         size = np.max(np.abs(dq)) if n else 0.0
         worst = np.max(np.abs(phi)) if m else 0.0
         if size <= dq_tol and worst <= phi_tol:

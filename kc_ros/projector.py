@@ -8,10 +8,15 @@ Phi(q) = 0 by the augmented Lagrangian iteration
     lambda <- lambda + alpha Phi(q + dq)
 
 (eq. (10) as printed omits lambda, which leaves Phi ~ |q - q*| / alpha; the
-multiplier update drives Phi to round-off at any alpha). Updating instead
-with the linearised value Phi + Phi_q dq was tried: one iteration fewer on
-the four-bar, but three times as many on 3D bodies with unmeasured joint
-centres. Velocities and
+multiplier update drives Phi to round-off at any alpha). From the second
+iteration on, the curvature of the distance constraints, sum lambda_k
+Hess(Phi_k), is added to the matrix when it stays positive definite, and the
+multiplier is then updated with the linearised value,
+lambda <- lambda + alpha (Phi + Phi_q dq): a penalty-regularised SQP step.
+Eq. (10) alone (Gauss-Newton) converges linearly, at a rate that grows with
+the size of the correction relative to the bodies, and stalls on bodies that
+deform by millimetres (a foot at heel strike). Every step is backtracked on
+the augmented Lagrangian, of which it is a descent direction. Velocities and
 accelerations use the same matrix (eqs. 11-12), each refined by the same
 multiplier update so that Phi_q qdot = 0 and Phi_q qddot + Phidot_q qdot = 0
 hold to round-off too.
@@ -179,6 +184,15 @@ class Projector:
         for iterations in range(1, self.max_iterations + 1):
             M = alpha * (J.T @ J) + np.diag(w_eff)
             rhs = target - w_meas * q - J.T @ (alpha * phi + lam)         # eq. (10)
+            newton = False
+            if iterations > 1:
+                # SQP step with the distance constraints' curvature (see _kernels.kcp).
+                M2 = M + self._distance_hessian(lam)
+                try:
+                    np.linalg.cholesky(M2)
+                    M, newton = M2, True
+                except np.linalg.LinAlgError:
+                    pass
             dq = np.linalg.solve(M, rhs)
             # Backtracking on the augmented Lagrangian (see _kernels.kcp).
             f0 = merit(q, phi, lam)
@@ -189,10 +203,14 @@ class Projector:
                 if merit(q_try, cons.phi(q_try) * rows, lam) <= f0:
                     break
                 step *= 0.5
-            q, dq = q_try, dq * step
+            dq = dq * step
+            if newton:
+                lam = lam + alpha * (phi + J @ dq)            # lambda += alpha Phi, linearised
+            q = q + dq
             set_dependent(q)
             phi, J = masked(q)
-            lam += alpha * phi                                              # lambda += alpha Phi
+            if not newton:
+                lam = lam + alpha * phi                                     # lambda += alpha Phi
             if (np.abs(dq).max(initial=0) <= self.dq_tol
                     and np.abs(phi).max(initial=0) <= self.phi_tol):
                 converged = True
@@ -213,6 +231,18 @@ class Projector:
         return Projection(q, qd, qdd, lam, float(np.linalg.norm(phi_full)),
                           float(np.linalg.norm(J_full @ qd)),
                           float(np.linalg.norm(J_full @ qdd + conv)), iterations, converged, free)
+
+    def _distance_hessian(self, lam):
+        """sum_k lam_k Hess(|p_i - p_j|^2 - L^2) over the distance constraints."""
+        cons = self.cons
+        H = np.zeros((cons.n_coords, cons.n_coords))
+        dim, n_pts = cons.dimension, cons.n_points
+        for k, (i, j) in enumerate(cons.pairs):
+            for a, b, sign in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
+                if a < n_pts and b < n_pts:
+                    for c in range(dim):
+                        H[a * dim + c, b * dim + c] += 2.0 * sign * lam[k]
+        return H
 
     def _dependent_rates(self, J, x, c, dep):
         """theta' of dependent angles from their own equation: g_theta theta' = -(g_p p' + c)."""
