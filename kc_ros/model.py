@@ -59,9 +59,9 @@ class Model:
         Body name -> its point names.
     calibration_markers : tuple of str
         Markers seen only in calibration trials (e.g. epicondyles), usable in rules.
-    templates : dict
-        After calibration: unmeasured point -> (marker names, their positions (k, 3), the
-        point (3,)) in one calibration frame; used to place the point at a stream's start.
+    shapes : dict
+        After calibration: body -> its rigid shape (n_points_of_body, 3), in the order of
+        ``bodies[name]``: places missing markers and joint centres at a stream's start.
     constraints : Constraints
     source : str
         The file the model came from ('<dict>' otherwise).
@@ -87,7 +87,7 @@ class Model:
     point_specs: dict
     source: str
     constraints: Constraints = field(repr=False, compare=False)
-    templates: dict = field(default_factory=dict, compare=False)
+    shapes: dict = field(default_factory=dict, compare=False)
 
     @property
     def point_names(self):
@@ -364,8 +364,8 @@ def model_from_dict(data, source='<dict>'):
 
     _check_determined(source, dim, coord_points, markers, pairs, angle_rows)
 
-    templates = _apply_calibration(source, data.get('calibration'), index, pairs, lengths,
-                                   markers, unmeasured)
+    shapes = _apply_calibration(source, data.get('calibration'), index, pairs, lengths,
+                                bodies)
     pairs_arr = np.array(pairs, int).reshape(-1, 2)
     lengths_arr = np.array(lengths, float)
     fixed_arr = np.array(fixed, float).reshape(-1, 3)
@@ -381,38 +381,31 @@ def model_from_dict(data, source='<dict>'):
                  driver_names=tuple(drivers), weights=weights, point_rules=rules,
                  bodies=bodies, calibration_markers=tuple(calib_markers),
                  point_specs={p: points_map[p] for p in unmeasured}, source=source,
-                 constraints=constraints, templates=templates)
+                 constraints=constraints, shapes=shapes)
 
 
-def _apply_calibration(source, calib, index, pairs, lengths, markers, unmeasured):
+def _apply_calibration(source, calib, index, pairs, lengths, bodies):
     """
-    Fill open distances from the ``calibration`` section; return its templates.
+    Fill open distances from the ``calibration`` section; return its body shapes.
 
-    ``calibration: {distances: [[a, b, L], ...], templates: {P: {markers: [...],
-    positions: [[x, y, z], ...], point: [x, y, z]}}, spread: [...]}``.
+    ``calibration: {distances: [[a, b, L], ...], shapes: {BODY: [[x, y, z], ...]},
+    spread: [...]}`` (a shape lists its body's points in the order of ``bodies``).
     """
     calib = _mapping(source, 'calibration', calib)
-    bad = sorted(set(calib) - {'distances', 'spread', 'templates'})
+    bad = sorted(set(calib) - {'distances', 'spread', 'shapes'})
     if bad:
         raise _err(source, f'calibration.{bad[0]}',
-                   'unknown key (valid: distances, spread, templates)')
-    templates = {}
-    for pname, spec in _mapping(source, 'calibration.templates', calib.get('templates')).items():
-        key = f'calibration.templates.{pname}'
-        if pname not in unmeasured:
-            raise _err(source, key, 'is not an unmeasured point of this model')
-        spec = _mapping(source, key, spec)
-        names = _name_list(source, f'{key}.markers', spec.get('markers'), allow_empty=False)
-        for n in names:
-            if n not in markers:
-                raise _err(source, f'{key}.markers', f'{n!r} is not a marker')
+                   'unknown key (valid: distances, spread, shapes)')
+    shapes = {}
+    for bname, shape in _mapping(source, 'calibration.shapes', calib.get('shapes')).items():
+        key = f'calibration.shapes.{bname}'
+        if bname not in bodies:
+            raise _err(source, key, 'is not a body of this model')
         try:
-            pos = np.array(spec.get('positions'), float).reshape(len(names), 3)
-            point = np.array(spec.get('point'), float).reshape(3)
+            shapes[bname] = np.array(shape, float).reshape(len(bodies[bname]), 3)
         except (TypeError, ValueError):
-            raise _err(source, key, 'positions must be one [x, y, z] per marker and point '
-                                    'one [x, y, z]') from None
-        templates[pname] = (tuple(names), pos, point)
+            raise _err(source, key, f'must be one [x, y, z] per point of the body '
+                                    f'({len(bodies[bname])})') from None
     where = {}
     for k, (ia, ib) in enumerate(pairs):
         where.setdefault(frozenset((ia, ib)), []).append(k)
@@ -432,7 +425,7 @@ def _apply_calibration(source, calib, index, pairs, lengths, markers, unmeasured
         for k in ks:
             if math.isnan(lengths[k]):
                 lengths[k] = length
-    return templates
+    return shapes
 
 
 def save_model(model, path, spread=None):
@@ -448,10 +441,8 @@ def save_model(model, path, spread=None):
             in zip(model.pairs, model.lengths, model.pair_sources)
             if src != 'link' and np.isfinite(L)]
     data['calibration'] = {'distances': dist}
-    if model.templates:
-        data['calibration']['templates'] = {
-            p: {'markers': list(names), 'positions': pos.tolist(), 'point': point.tolist()}
-            for p, (names, pos, point) in model.templates.items()}
+    if model.shapes:
+        data['calibration']['shapes'] = {b: s.tolist() for b, s in model.shapes.items()}
     if spread is not None:
         data['calibration']['spread'] = [float(x) for x in spread]
     Path(path).write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
@@ -550,6 +541,7 @@ def calibrate(model, markers, extra=None, min_fraction=0.5):
     index = {n: i for i, n in enumerate(names)}
     shapes = {b: _body_shape(P[:, [index[n] for n in pts]], min_fraction)
               for b, pts in model.bodies.items()}
+    shapes = {b: s for b, s in shapes.items() if s is not None}
     for k, (ia, ib) in enumerate(model.pairs):
         d = np.linalg.norm(P[:, ia] - P[:, ib], axis=1)
         ok = np.isfinite(d)
@@ -567,7 +559,7 @@ def calibrate(model, markers, extra=None, min_fraction=0.5):
             lengths[k] = float(np.median(d[ok]))
         spread[k] = float(np.std(d[ok])) if ok.any() else math.nan
     calibrated = model.with_lengths(lengths)
-    return replace(calibrated, templates=_templates(model, P)), spread
+    return replace(calibrated, shapes=shapes), spread
 
 
 def _body_shape(X, min_fraction):
@@ -590,28 +582,6 @@ def _body_shape(X, min_fraction):
             aligned[k] = c @ (u @ np.diag([1.0, 1.0, d]) @ vt).T
         ref = np.median(aligned, axis=0)
     return ref
-
-
-def _templates(model, P):
-    """For each unmeasured point, its position among the markers of its best-seen body."""
-    index = {n: i for i, n in enumerate(model.point_names)}
-    out = {}
-    for pname in model.unmeasured_names:
-        best = None
-        for members in model.bodies.values():
-            if pname not in members:
-                continue
-            mk = [n for n in members if n in model.marker_names]
-            if len(mk) < 3:
-                continue
-            cols = [index[n] for n in mk] + [index[pname]]
-            full = np.isfinite(P[:, cols]).all(axis=(1, 2))
-            if full.any() and (best is None or len(mk) > len(best[0])):
-                k = int(np.flatnonzero(full)[0])
-                best = (tuple(mk), P[k, cols[:-1]].copy(), P[k, cols[-1]].copy())
-        if best is not None:
-            out[pname] = best
-    return out
 
 
 def point_table(model, markers, extra=None):

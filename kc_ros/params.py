@@ -54,10 +54,14 @@ SPEC = {
     'projection.tolerance': (1.0e-10, 'relative convergence tolerance (times the model length '
                                       'for |dq|, its square for |Phi|), > 0'),
     'projection.max_iterations': (50, 'position iterations per frame, >= 1'),
+    'outliers.threshold': (0.0, 'm; > 0: a marker farther than this from the consistent model '
+                                 'is down-weighted (Huber weight threshold / distance) and the '
+                                 'frame projected again; 0 = off'),
+    'outliers.iterations': (3, 'reweighting passes per frame, >= 1'),
     'qos_depth': (10, 'queue depth of the subscription and the publishers, >= 1'),
     'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
 }
-_INTS = ('projection.max_iterations', 'qos_depth')
+_INTS = ('projection.max_iterations', 'qos_depth', 'outliers.iterations')
 
 
 @dataclass(frozen=True)
@@ -138,6 +142,9 @@ def validate(values, source='<parameters>'):
                  'diagnostics_period'):
         if out[name] <= 0:
             raise ParamError(f'{source}: {name}: must be > 0, got {out[name]!r}')
+    if out['outliers.threshold'] < 0:
+        raise ParamError(f'{source}: outliers.threshold: must be >= 0 (0 = off), '
+                         f'got {out["outliers.threshold"]!r}')
     if out['smoother.cutoff_hz'] < 0:
         raise ParamError(f'{source}: smoother.cutoff_hz: must be >= 0 (0 = use gamma and beta), '
                          f'got {out["smoother.cutoff_hz"]!r}')

@@ -86,13 +86,13 @@ class Estimate:
     restarted: bool
 
 
-def _rigid_map(ref, cur, point):
-    """Map `point` by the rigid motion that best takes the markers `ref` to `cur` (Kabsch)."""
+def _rigid_map(ref, cur, points):
+    """Map `points` (k, 3) by the rigid motion that best takes `ref` to `cur` (Kabsch)."""
     ca, cb = ref.mean(axis=0), cur.mean(axis=0)
     u, _, vt = np.linalg.svd((cur - cb).T @ (ref - ca))
     d = np.sign(np.linalg.det(u @ vt)) or 1.0
     R = u @ np.diag([1.0, 1.0, d]) @ vt
-    return cb + R @ (point - ca)
+    return cb + (points - ca) @ R.T
 
 
 def _wrap(x):
@@ -125,6 +125,8 @@ class Pipeline:
         self.projector = Projector(model, p['method'], p['projection.penalty'],
                                    p['projection.tolerance'], p['projection.max_iterations'])
         self.max_gap = p['smoother.max_gap']
+        self.outlier_threshold = p['outliers.threshold']
+        self.outlier_iterations = p['outliers.iterations']
         dim, n_pts = model.dimension, model.n_points
         self._n_pc = n_pts * dim
         self._angle_slice = slice(self._n_pc, model.n_coords)
@@ -245,6 +247,13 @@ class Pipeline:
         proj = self.projector.project(q_in if self.projector.method != 'raw' else
                                       np.where(measured, q_in, np.nan),
                                       v.copy(), a.copy(), w, q_start=q_in)
+        down = None
+        if self.outlier_threshold > 0 and self.projector.method != 'raw' \
+                and np.isfinite(proj.q).all():
+            proj, down = self._reweight(proj, X, seen, q_in, v, a, w)
+            if down is not None:
+                measured[:self._marker_cols] &= np.repeat(down >= 1.0, dim)
+                weights = down if weights is None else weights * down
         q, qd, qdd = proj.q, proj.qd, proj.qdd
         if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(qdd).all()):
             # The projection broke down (e.g. a start far from any assembly): report it
@@ -261,24 +270,70 @@ class Pipeline:
             self._store(t, q, qd, qdd, proj.multipliers)
         return self._estimate(t, q, qd, qdd, proj, seen, weights, restart)
 
+    def _reweight(self, proj, X, seen, q_in, v, a, w):
+        """
+        Down-weight markers far from the consistent model (iteratively reweighted projection).
+
+        A marker whose distance r from its projected position exceeds the threshold c gets
+        the Huber weight c / r, and the frame is projected again, until the weights settle:
+        one bad marker then no longer drags its whole body. Returns the projection and the
+        per-marker factors (None when no marker was down-weighted).
+        """
+        dim, c = self.model.dimension, self.outlier_threshold
+        factors = np.ones(self.model.n_markers)
+        changed = False
+        for _ in range(self.outlier_iterations):
+            P = proj.q[:self._marker_cols].reshape(-1, dim)
+            r = np.linalg.norm(P - X, axis=1)
+            new = np.where(seen & (r > c), c / np.where(r > 0, r, 1.0), 1.0)
+            if np.allclose(new, factors, rtol=1e-3, atol=1e-6):
+                break
+            factors = new
+            changed = True
+            w2 = w.copy()
+            w2[:self._marker_cols] *= np.repeat(factors, dim)
+            proj = self.projector.project(q_in, v.copy(), a.copy(), w2, q_start=proj.q)
+        if not changed or (factors >= 1.0).all():
+            return proj, None
+        return proj, factors
+
     def _store(self, t, q, qd, qdd, lam):
         self._t = t
         self._q, self._qd, self._qdd = q.copy(), qd.copy(), qdd.copy()
         self._lam = lam
 
     def _first_guess(self, q_star, seen):
-        """Start values for the first frame: rules for unmeasured points, else neighbours."""
+        """Start values for the first frame: body shapes, then rules, then neighbours."""
         model, dim = self.model, self.model.dimension
         guess = q_star.copy()
-        P = point_table(model, np.where(np.isnan(q_star[:self._marker_cols]), np.nan,
-                                        q_star[:self._marker_cols]).reshape(1, -1, dim))[0]
+        P = np.full((model.n_points, 3), np.nan)
+        P[:model.n_markers, :dim] = q_star[:self._marker_cols].reshape(-1, dim)
+        if dim == 2:
+            P[:model.n_markers, 2] = 0.0
+        # Body shapes from calibration: fit each to its known points, place the others;
+        # repeat, so that joint centres found from one body help place the next.
         index = {n: i for i, n in enumerate(model.point_names)}
-        for pname, (names, ref, point) in model.templates.items():
-            i = index[pname]
-            cur = np.array([P[index[n]] for n in names])
-            ok = np.isfinite(cur).all(axis=1)
-            if ok.sum() >= 3 and not np.isfinite(P[i]).all():
-                P[i] = _rigid_map(ref[ok], cur[ok], point)
+        for _ in range(len(model.shapes)):
+            progress = False
+            for bname, shape in model.shapes.items():
+                rows = [index[n] for n in model.bodies[bname] if n in index]
+                cols = [k for k, n in enumerate(model.bodies[bname]) if n in index]
+                cur = P[rows]
+                ok = np.isfinite(cur).all(axis=1)
+                if ok.sum() >= 3 and not ok.all():
+                    mapped = _rigid_map(shape[cols][ok], cur[ok], shape[cols][~ok])
+                    P[np.array(rows)[~ok]] = mapped
+                    progress = True
+            if not progress:
+                break
+        if not np.isfinite(P).all():
+            # Placement rules that this one frame can evaluate (not functional ones).
+            simple = {k: r for k, r in model.point_rules.items() if r[0] != 'joint'}
+            if simple:
+                table = point_table(replace(model, point_rules=simple),
+                                    q_star[:self._marker_cols].reshape(1, -1, dim))[0]
+                todo = ~np.isfinite(P).all(axis=1)
+                P[todo] = table[:model.n_points][todo]
         known = np.isfinite(P).all(axis=1)
         rng = np.random.default_rng(0)
         for _ in range(3):     # neighbours of neighbours for chains of unknown points

@@ -573,7 +573,7 @@ def test_calibration_section_fills_open_lengths_only():
 
 
 CALIBRATION_ERRORS = [
-    ({'colour': 1}, 'calibration.colour', r'unknown key \(valid: distances, spread, templates\)'),
+    ({'colour': 1}, 'calibration.colour', r'unknown key \(valid: distances, spread, shapes\)'),
     ([1], 'calibration', 'must be a mapping, got list'),
     ({'distances': [['M1', 'M2']]}, 'calibration.distances[0]', r'must be \[a, b, length\]'),
     ({'distances': [['M1', 'M3', 0.1], ['M1', 'Q', 0.1]]}, 'calibration.distances[1]',
