@@ -55,8 +55,8 @@ SPEC = {
                                       'for |dq|, its square for |Phi|), > 0'),
     'projection.max_iterations': (50, 'position iterations per frame, >= 1'),
     'outliers.threshold': (0.0, 'm; > 0: a marker farther than this from the consistent model '
-                                 'is down-weighted (Huber weight threshold / distance) and the '
-                                 'frame projected again; 0 = off'),
+                                'is down-weighted (Huber weight threshold / distance) and the '
+                                'frame projected again; 0 = off'),
     'outliers.iterations': (3, 'reweighting passes per frame, >= 1'),
     'qos_depth': (10, 'queue depth of the subscription and the publishers, >= 1'),
     'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
