@@ -82,11 +82,13 @@ def report(label, model_name, static, walk, spikes, data, threshold):
     print(f'   {"body":<10}{"raw distance SD (mm)":>26}{"after (mm)":>14}')
     for body in sd_raw:
         r, o = sd_raw[body], sd_out[body]
-        print(f'   {body:<10}{np.nanmedian(r):12.2f} (max {np.nanmax(r):6.2f}){np.nanmax(o):14.2e}')
+        print(f'   {body:<10}{np.nanmedian(r):12.2f} (max {np.nanmax(r):6.2f})'
+              f'{np.nanmax(o):14.2e}')
     clean = status == MEASURED
     disp = np.linalg.norm(P - raw, axis=2) * 1e3
-    print(f'   RMS displacement of clean markers from raw: {np.sqrt(np.mean(disp[clean] ** 2)):.2f}'
-          f' mm (median {np.median(disp[clean]):.2f} mm)')
+    rms = np.sqrt(np.mean(disp[clean] ** 2))
+    print(f'   RMS displacement of clean markers from raw: {rms:.2f} mm '
+          f'(median {np.median(disp[clean]):.2f} mm)')
     for name, ranges in spikes.items():
         i = model.marker_names.index(name)
         for a, b in ranges:
