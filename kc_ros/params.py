@@ -58,10 +58,14 @@ SPEC = {
                                 'is down-weighted (Huber weight threshold / distance) and the '
                                 'frame projected again; 0 = off'),
     'outliers.iterations': (3, 'reweighting passes per frame, >= 1'),
+    'calibration.frames': (0, 'frames: > 0 calibrates a model with open lengths from the first '
+                              'frames of the stream (they are dropped, reason calibrating); '
+                              '0 = such a model is refused'),
     'qos_depth': (10, 'queue depth of the subscription and the publishers, >= 1'),
     'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
 }
 _INTS = ('projection.max_iterations', 'qos_depth', 'outliers.iterations')
+_NON_NEGATIVE_INTS = ('calibration.frames',)
 
 
 @dataclass(frozen=True)
@@ -129,9 +133,11 @@ def validate(values, source='<parameters>'):
         if isinstance(value, bool) or not isinstance(value, (int, float)) \
                 or not math.isfinite(value):
             raise ParamError(f'{source}: {name}: must be a finite number, got {value!r}')
-        if name in _INTS:
-            if int(value) != value or value < 1:
-                raise ParamError(f'{source}: {name}: must be an integer >= 1, got {value!r}')
+        if name in _INTS or name in _NON_NEGATIVE_INTS:
+            low = 1 if name in _INTS else 0
+            if int(value) != value or value < low:
+                raise ParamError(f'{source}: {name}: must be an integer >= {low}, '
+                                 f'got {value!r}')
             out[name] = int(value)
         else:
             out[name] = float(value)

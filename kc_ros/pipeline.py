@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from kc_ros.errors import FrameError, ModelError, ParamError
-from kc_ros.model import point_table
+from kc_ros.model import calibrate, point_table
 from kc_ros.params import load_params
 from kc_ros.projector import angle_function, Projector
 from kc_ros.smoother import NewmarkSmoother
@@ -113,20 +113,34 @@ class Pipeline:
     """
 
     def __init__(self, model, params=None):
-        if model.needs_calibration:
-            raise ModelError(f'{model.source}: the model has open lengths (null links or '
-                             f'bodies); calibrate it first (kc_ros.model.calibrate or '
-                             f'kc_bag calibrate)')
-        self.model = model
         self.params = params if params is not None else load_params()
         p = self.params
+        self.calibration_frames = p['calibration.frames']
+        if model.needs_calibration and not self.calibration_frames:
+            raise ModelError(f'{model.source}: the model has open lengths (null links or '
+                             f'bodies); calibrate it first (kc_bag calibrate, or '
+                             f'kc_ros.model.calibrate), or set calibration.frames to calibrate '
+                             f'it from the first frames of the stream')
         self.smoother = NewmarkSmoother(model.n_coords, p['smoother.gamma'], p['smoother.beta'],
                                         p['smoother.cutoff_hz'], p['smoother.damping'])
-        self.projector = Projector(model, p['method'], p['projection.penalty'],
-                                   p['projection.tolerance'], p['projection.max_iterations'])
         self.max_gap = p['smoother.max_gap']
         self.outlier_threshold = p['outliers.threshold']
         self.outlier_iterations = p['outliers.iterations']
+        self.uncalibrated = model
+        self._calibration = []
+        self._use_model(model)
+        self.reset()
+
+    def _use_model(self, model):
+        """Set up the model-dependent parts (again after calibrating from the stream)."""
+        p = self.params
+        self.model = model
+        self.calibration_spread = None
+        if model.needs_calibration:
+            self.projector = None
+            return
+        self.projector = Projector(model, p['method'], p['projection.penalty'],
+                                   p['projection.tolerance'], p['projection.max_iterations'])
         dim, n_pts = model.dimension, model.n_points
         self._n_pc = n_pts * dim
         self._angle_slice = slice(self._n_pc, model.n_coords)
@@ -134,7 +148,25 @@ class Pipeline:
         self._cons = model.constraints
         self._partners = self._point_partners()
         self._angles = angle_function(model)
-        self.reset()
+
+    def _collect_calibration(self, t, m):
+        """Buffer a frame for calibration from the stream; calibrate when enough are in."""
+        self._calibration.append(np.asarray(m, float)[:, :self.model.dimension].copy())
+        n = len(self._calibration)
+        if n < self.calibration_frames:
+            raise FrameError(f'calibrating the model from the stream: frame {n} of '
+                             f'{self.calibration_frames}')
+        frames = np.array(self._calibration)
+        self._calibration = []
+        try:
+            model, spread = calibrate(self.uncalibrated, frames)
+        except ModelError as exc:
+            raise FrameError(f'calibration from the stream failed, collecting again: '
+                             f'{exc}') from None
+        self._use_model(model)
+        self.calibration_spread = spread
+        raise FrameError(f'calibrated the model from {n} frames (distance SD median '
+                         f'{np.nanmedian(spread) * 1e3:.2f} mm)')
 
     def reset(self):
         """Forget the stream (the model and parameters stay)."""
@@ -196,6 +228,8 @@ class Pipeline:
 
         """
         t, m = self.check_frame(t, markers)
+        if self.projector is None:
+            self._collect_calibration(t, m)
         model, dim = self.model, self.model.dimension
         X = m[:, :dim]
         seen = np.isfinite(X).all(axis=1)
