@@ -15,11 +15,13 @@ NESTED = {'model': 'fourbar.yaml', 'method': 'kc',
           'smoother': {'gamma': 2.0, 'beta': 3.0, 'cutoff_hz': 0.0, 'damping': 0.5,
                        'max_gap': 0.3},
           'projection': {'penalty': 1.0e5, 'tolerance': 1.0e-9, 'max_iterations': 30},
+          'outliers': {'threshold': 0.02, 'iterations': 2}, 'calibration': {'frames': 10},
           'qos_depth': 5, 'diagnostics_period': 2.0}
 FLAT = {'model': 'fourbar.yaml', 'method': 'kc', 'smoother.gamma': 2.0, 'smoother.beta': 3.0,
         'smoother.cutoff_hz': 0.0, 'smoother.damping': 0.5, 'smoother.max_gap': 0.3,
         'projection.penalty': 1.0e5, 'projection.tolerance': 1.0e-9,
-        'projection.max_iterations': 30, 'qos_depth': 5, 'diagnostics_period': 2.0}
+        'projection.max_iterations': 30, 'outliers.threshold': 0.02, 'outliers.iterations': 2,
+        'calibration.frames': 10, 'qos_depth': 5, 'diagnostics_period': 2.0}
 
 
 def write(tmp_path, data, name='kc_node.yaml'):
