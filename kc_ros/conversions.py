@@ -139,7 +139,7 @@ def markers_from_cloud(msg, n_markers):
     return markers
 
 
-def cloud_from_points(points, header, dtype=np.float64):
+def cloud_from_points(points, header, dtype=np.float64, status=None):
     """
     Build a ``sensor_msgs/PointCloud2`` with fields x, y, z from an array.
 
@@ -151,6 +151,10 @@ def cloud_from_points(points, header, dtype=np.float64):
         Stamp and frame of the cloud.
     dtype : numpy dtype, optional
         ``np.float64`` (default, point_step 24) or ``np.float32`` (point_step 12).
+    status : array_like of int, shape (n,), optional
+        Per-point status (``kc_ros.pipeline`` codes: 0 measured, 1 reconstructed,
+        2 solved, 3 unrecoverable, 4 down-weighted), added as a UINT8 field ``status``
+        after z; the point is then padded to 4 values (point_step 32 for float64).
 
     Returns
     -------
@@ -178,10 +182,22 @@ def cloud_from_points(points, header, dtype=np.float64):
     msg.fields = [PointField(name=n, offset=i * size, datatype=datatype, count=1)
                   for i, n in enumerate(('x', 'y', 'z'))]
     msg.is_bigendian = False
-    msg.point_step = 3 * size
-    msg.row_step = 3 * size * points.shape[0]
-    msg.data = data.tobytes()
     msg.is_dense = bool(np.isfinite(data).all())
+    if status is None:
+        msg.point_step = 3 * size
+        msg.data = data.tobytes()
+    else:
+        status = np.asarray(status).reshape(points.shape[0])
+        padded = np.zeros((points.shape[0], 4), dtype.newbyteorder('<'))
+        padded[:, :3] = data
+        raw = padded.view(np.uint8).reshape(points.shape[0], 4 * size)
+        raw[:, 3 * size] = status.astype(np.uint8)
+        raw[:, 3 * size + 1:] = 0
+        msg.fields.append(PointField(name='status', offset=3 * size, datatype=PointField.UINT8,
+                                     count=1))
+        msg.point_step = 4 * size
+        msg.data = raw.tobytes()
+    msg.row_step = msg.point_step * points.shape[0]
     return msg
 
 

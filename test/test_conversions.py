@@ -313,3 +313,14 @@ def test_stamp_values_and_range():
     assert stamp_to_ns(stamp_from_sec(0.1)) == 100_000_000
     with pytest.raises(ValueError, match='outside the range'):
         stamp_from_ns(2**31 * 10**9)
+
+
+def test_cloud_with_status_field_round_trip():
+    points = np.arange(12.0).reshape(4, 3) + 1.0
+    msg = cloud_from_points(points, Header(frame_id='world'), status=[0, 1, 2, 3])
+    assert [f.name for f in msg.fields] == ['x', 'y', 'z', 'status']
+    assert msg.fields[3].datatype == PointField.UINT8 and msg.fields[3].offset == 24
+    assert msg.point_step == 32 and msg.row_step == 128 and len(msg.data) == 128
+    np.testing.assert_array_equal(markers_from_cloud(msg, 4), points)
+    status = np.frombuffer(bytes(msg.data), np.uint8).reshape(4, 32)[:, 24]
+    np.testing.assert_array_equal(status, [0, 1, 2, 3])
