@@ -25,6 +25,7 @@ import os
 from pathlib import Path
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -59,8 +60,8 @@ def trial_markers(kind, rate, seconds):
     return chain_trial(duration=seconds, rate=rate, noise=0.002)[1]
 
 
-def publish(kind, rate, seconds, domain):
-    """Publisher process: WARMUP + `seconds` of frames; print the measured stamps as JSON."""
+def publish(kind, rate, seconds, domain, out):
+    """Publisher process: WARMUP + `seconds` of frames; the measured ones go to `out` (JSON)."""
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header
 
@@ -89,7 +90,7 @@ def publish(kind, rate, seconds, domain):
         if k >= n_warm:
             frames.append((wall + round(k * 1e9 / rate), ns))
     achieved = (len(markers) - 1) / (time.monotonic() - start)
-    print(json.dumps({'frames': frames, 'achieved_hz': achieved}))
+    Path(out).write_text(json.dumps({'frames': frames, 'achieved_hz': achieved}))
     node.destroy_node()
     rclpy.shutdown(context=context)
 
@@ -148,24 +149,32 @@ class Receiver:
 def run_model(label, kind, model_path, rates, seconds, domain):
     """Start one node for the model, run every rate; return rows of figures."""
     env = _env(domain)
+    log = tempfile.TemporaryFile('w+')   # not a pipe: a full pipe would block the node
     node = subprocess.Popen(
         [sys.executable, '-m', 'kc_ros.node', '--ros-args', '--params-file',
          str(ROOT / 'config' / 'kc_node.yaml'), '-p', f'model:={model_path}', '-p',
-         'diagnostics_period:=0.25'], env=env, stderr=subprocess.PIPE, text=True)
+         'diagnostics_period:=0.25'], env=env, stderr=log)
     rx = Receiver(domain)
     rows = []
     try:
-        if not rx.spin_until(lambda: all(s.get_publisher_count() for s in rx.subs), 60.0):
+        if not rx.spin_until(lambda: all(s.get_publisher_count() for s in rx.subs), 120.0):
             node.terminate()
-            raise SystemExit(f'kc_node did not start: {node.communicate(timeout=30)[1]}')
+            node.wait(timeout=30)
+            log.seek(0)
+            raise SystemExit(f'kc_node did not start:\n{log.read()}')
         for rate in rates:
+            print(f'  {label} at {rate:g} Hz ...', file=sys.stderr, flush=True)
             before = rx.fresh_diagnostics()
-            pub = subprocess.Popen(
-                [sys.executable, __file__, '--publish', kind, '--rate', str(rate), '--seconds',
-                 str(seconds), '--domain', str(domain)], env=env, stdout=subprocess.PIPE,
-                text=True)
-            rx.spin_until(lambda: pub.poll() is not None, WARMUP + seconds + 60.0)
-            out = json.loads(pub.communicate(timeout=30)[0])
+            with tempfile.TemporaryDirectory() as folder:
+                path = Path(folder) / 'frames.json'
+                pub = subprocess.Popen(
+                    [sys.executable, __file__, '--publish', kind, '--rate', str(rate),
+                     '--seconds', str(seconds), '--domain', str(domain), '--out', str(path)],
+                    env=env)
+                rx.spin_until(lambda: pub.poll() is not None, WARMUP + seconds + 120.0)
+                if pub.wait(timeout=30) != 0:
+                    raise SystemExit('the publisher failed')
+                out = json.loads(path.read_text())
             # drain: until no output arrived for 0.5 s
             while True:
                 n = len(rx.arrivals)
@@ -197,9 +206,10 @@ def main(argv=None):
                     help='ROS_DOMAIN_ID of the four-bar run; +15 for the chain')
     ap.add_argument('--publish', choices=('fourbar', 'chain'), help=argparse.SUPPRESS)
     ap.add_argument('--rate', type=float, help=argparse.SUPPRESS)
+    ap.add_argument('--out', help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.publish:
-        return publish(args.publish, args.rate, args.seconds, args.domain)
+        return publish(args.publish, args.rate, args.seconds, args.domain, args.out)
     for key, value in _env(args.domain).items():
         os.environ.setdefault(key, value)
     from kc_ros import config_path, load_model

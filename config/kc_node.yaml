@@ -20,7 +20,7 @@ kc_node:
       penalty: 1.0e+6           # penalty factor alpha of eqs. (10)-(12), dimensionless, > 0
       tolerance: 1.0e-10        # relative convergence tolerance (times the model length for |dq|,
                                 # its square for |Phi|), dimensionless, > 0
-      max_iterations: 20        # position iterations per frame, >= 1
+      max_iterations: 50        # position iterations per frame, >= 1
     qos_depth: 10               # messages; queue depth of the subscription and publishers, >= 1
                                 # (read-only: fixed when the node starts)
     diagnostics_period: 1.0     # s between /diagnostics messages, > 0

@@ -192,10 +192,10 @@ def replay(path, rate=1.0, loop=False, topics=None, wait_for_subscribers=0.0, de
                     while True:
                         if _stopped(stop):
                             break
-                        delay = due - time.monotonic()
-                        if delay <= 0:
+                        left = due - time.monotonic()
+                        if left <= 0:
                             break
-                        time.sleep(min(delay, 0.1))
+                        time.sleep(min(left, 0.1))
                     if _stopped(stop):
                         break
                     pubs[topic].publish(bytes(data))
@@ -208,6 +208,8 @@ def replay(path, rate=1.0, loop=False, topics=None, wait_for_subscribers=0.0, de
                 step = (last - first) / NS_PER_S / max(n - 1, 1)
                 offset += ((last - first) / NS_PER_S + step) / rate
             for topic, pub in pubs.items():
+                if _stopped(stop):   # interrupted: do not wait for acknowledgements
+                    break
                 if qos[topic]['reliability'] == 'reliable' and pub.get_subscription_count():
                     if not pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
                         result.unacked.append(topic)

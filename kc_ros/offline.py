@@ -30,9 +30,9 @@ from kc_ros.conversions import (
     markers_from_cloud, NS_PER_S, stamp_from_ns, stamp_to_ns, stamp_to_sec)
 from kc_ros.errors import BagError, FrameError, ParamError
 from kc_ros.metrics import eta, format_eta_table
+from kc_ros.mocap_files import read_mocap
 from kc_ros.model import load_model, Model
 from kc_ros.node import frame_reason, FrameStats
-from kc_ros.mocap_files import read_mocap
 from kc_ros.params import config_path, load_params, Params
 from kc_ros.pipeline import Pipeline
 from kc_ros.smoother import WARMUP
@@ -375,6 +375,11 @@ class ProcessSummary:
         return '\n'.join(lines)
 
 
+def _absolute(topic):
+    """Topic names in a bag are absolute; a relative one is taken in the root namespace."""
+    return topic if topic.startswith('/') else '/' + topic
+
+
 def _params(params):
     return params if isinstance(params, Params) else load_params(params)
 
@@ -422,6 +427,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
     """
     params = _params(params)
     model = _model(model, params)
+    input_topic = _absolute(input_topic)
     in_path, out_path = Path(in_path), Path(out_path)
     if in_path.resolve() == out_path.resolve():
         raise BagError(f'{out_path}: the output must not be the input bag')
@@ -499,7 +505,7 @@ class _Run:
         summary = self.summary
         summary.dropped[reason] = summary.dropped.get(reason, 0) + 1
         summary.first_drops.setdefault(reason, (stamp_ns, str(exc)))
-        self.stats.drop(reason)
+        self.stats.dropped[reason] = self.stats.dropped.get(reason, 0) + 1
         return []
 
     def frame(self, data, log_ns):
@@ -814,6 +820,7 @@ def import_mocap(src, out_path, model=None, frame_id='world', force=False, topic
         The trial as written (after selection).
 
     """
+    topic = _absolute(topic)
     trial = read_mocap(src)
     if model is not None:
         model = _model(model)
@@ -952,6 +959,7 @@ def plot(path, coordinates, out_png, model=None, params=None, input_topic=INPUT_
     from matplotlib import pyplot as plt
 
     model = _model(model, params)
+    input_topic = _absolute(input_topic)
     reader = BagReader(path)
     topics = reader.topics()
     for topic in (input_topic, '/consistent/coordinates', '/consistent/markers'):

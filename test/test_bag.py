@@ -429,7 +429,8 @@ def stamp_times(truth):
 def test_score_equals_the_core_study(tmp_path, capsys, monkeypatch, pattern):
     raw, out = tmp_path / 'raw.mcap', tmp_path / 'out.mcap'
     assert main(['fourbar', str(raw), '--noise', pattern, '--seed', '11']) == 0
-    assert main(['process', str(raw), str(out), '--params', str(PARAMS)]) == 0
+    # no --params: the defaults, which the study uses too
+    assert main(['process', str(raw), str(out)]) == 0
     capsys.readouterr()
     code, text, _ = run(capsys, 'score', out, '--json')
     assert code == 0
@@ -439,13 +440,13 @@ def test_score_equals_the_core_study(tmp_path, capsys, monkeypatch, pattern):
     got = np.array([[np.nan if result['eta_percent'][name][key] is None else
                      result['eta_percent'][name][key] for name in COORDINATE_NAMES]
                     for key in ('q', 'qdot', 'qddot')])
-    # The study steps the pipeline at t = 0.01 k; a bag carries integer ns, and t from the
-    # stamp is 1 ulp off 0.01 k for 27 of the 201 frames. qddot's eta moves by ~2e-8 for
-    # that, so against the study as it is the agreement is 1e-6 ...
     want = study(pattern, seed=11)['Newmark (3.5, 40)']['kcp']
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
-    # ... and with the study given the stamps' times it is exact.
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    # The study steps the pipeline at t = 0.01 k; a bag carries integer ns, and the time a
+    # node (and process) takes from a stamp, sec + nanosec / 1e9, is 1 ulp off 0.01 k for
+    # 27 of the 201 frames. The agreement above holds while the pipeline is insensitive to
+    # that; with the study given the stamps' times it is exact by construction:
     original = study_module.make_fourbar_trial
 
     def trial_at_stamp_times(*args, **kwargs):
@@ -454,7 +455,7 @@ def test_score_equals_the_core_study(tmp_path, capsys, monkeypatch, pattern):
 
     monkeypatch.setattr(study_module, 'make_fourbar_trial', trial_at_stamp_times)
     want = study(pattern, seed=11)['Newmark (3.5, 40)']['kcp']
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
 def test_score_text_names_the_warmup(capsys, fourbar_bags):

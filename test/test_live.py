@@ -190,6 +190,18 @@ def test_record_refuses_an_existing_file_and_stops_after_duration(tmp_path, caps
     assert BagReader(tmp_path / 'empty.mcap').summary()['complete']
 
 
+def test_replay_stops_cleanly_on_ctrl_c(tmp_path, procs, fourbar_bag):
+    domain = next(_DOMAINS)
+    player = procs(['-m', 'kc_ros.bag', 'replay', fourbar_bag, '--loop', '--topics',
+                    '/markers'], domain)
+    deadline = time.monotonic() + 20
+    result = live.record(tmp_path / 'some.mcap', ['/markers'], domain_id=domain,
+                         stop=lambda c: c.get('/markers', 0) >= 5 or time.monotonic() > deadline)
+    assert result.counts.get('/markers', 0) >= 5, 'the replay never published'
+    code, out, err = player.finish(timeout=15, sig=signal.SIGINT)
+    assert code == 130 and 'interrupted after' in out and 'Traceback' not in err
+
+
 # ---------------------------------------------------------------- in process
 
 def test_replay_loops_until_stopped(tmp_path):
