@@ -67,6 +67,14 @@ def _parser():
     p.add_argument('--params', metavar='FILE', help='parameters file naming the model')
     p.add_argument('--input-topic', default='/markers')
 
+    p = sub.add_parser('calibrate', help='fill a model\'s open lengths from a static trial')
+    p.add_argument('input', metavar='STATIC', help='a bag of /markers (kc_bag import), TRC or C3D')
+    p.add_argument('--model', required=True, metavar='M', help='model file with open lengths')
+    p.add_argument('-o', '--output', required=True, metavar='M_calibrated.yaml')
+    p.add_argument('--input-topic', default='/markers')
+    p.add_argument('--frames', type=int, metavar='N', help='use only the first N frames')
+    p.add_argument('--force', action='store_true', help='overwrite the output')
+
     p = sub.add_parser('replay', help='publish a bag with its recorded timing')
     p.add_argument('input', metavar='IN')
     p.add_argument('--rate', type=float, default=1.0, help='speed factor (1)')
@@ -118,6 +126,8 @@ def _run(args):
         out = offline.plot(args.input, args.coordinates, args.output, model=args.model,
                            params=args.params, input_topic=args.input_topic)
         print(f'{out}: written')
+    elif args.command == 'calibrate':
+        _calibrate(args)
     elif args.command == 'replay':
         from kc_ros import live
         result = live.replay(args.input, rate=args.rate, loop=args.loop, topics=args.topics,
@@ -134,6 +144,27 @@ def _run(args):
                              force=args.force, on_ready=ready)
         print(result.format())
     return 0
+
+
+def _calibrate(args):
+    from pathlib import Path
+
+    from kc_ros.calibration import calibrate_trial, read_trial, rigidity_report
+    from kc_ros.model import load_model, save_model
+    from kc_ros.params import resolve_config_path
+    out = Path(args.output)
+    if out.exists() and not args.force:
+        raise KcError(f'{out}: exists; use --force to overwrite it')
+    model = load_model(resolve_config_path(args.model, None, 'model'))
+    trial = read_trial(args.input, args.input_topic)
+    calibrated, spread, n = calibrate_trial(model, trial, args.frames)
+    save_model(calibrated, out, spread, comment=(
+        f'{model.name} ({Path(model.source).name}) calibrated by kc_bag calibrate on {n} '
+        f'frames of {Path(args.input).name}.\nBody distances and shapes are in the '
+        f'calibration section; spread is the SD of each distance over that trial (metres).'))
+    print(f'{out}: {model.name} calibrated on {n} frames of {args.input}')
+    print('how rigid each body was in that trial (SD of its distances):')
+    print('\n'.join(rigidity_report(calibrated, spread)))
 
 
 def main(argv=None):

@@ -428,7 +428,7 @@ def _apply_calibration(source, calib, index, pairs, lengths, bodies):
     return shapes
 
 
-def save_model(model, path, spread=None):
+def save_model(model, path, spread=None, comment=None):
     """
     Write a model file, with its calibrated distances in a ``calibration`` section.
 
@@ -445,7 +445,8 @@ def save_model(model, path, spread=None):
         data['calibration']['shapes'] = {b: s.tolist() for b, s in model.shapes.items()}
     if spread is not None:
         data['calibration']['spread'] = [float(x) for x in spread]
-    Path(path).write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+    head = ''.join(f'# {line}\n' for line in (comment or '').splitlines())
+    Path(path).write_text(head + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
 
 
 def model_dict(model):
@@ -582,6 +583,46 @@ def _body_shape(X, min_fraction):
             aligned[k] = c @ (u @ np.diag([1.0, 1.0, d]) @ vt).T
         ref = np.median(aligned, axis=0)
     return ref
+
+
+def fill_from_shapes(model, P, average=False):
+    """
+    Place unknown points of P (n_points, 3) by the calibrated body shapes, in place.
+
+    Each body's shape is fitted (Kabsch) to its known points and gives the others; this is
+    repeated so that a joint centre found from one body helps place the next. With
+    `average`, a point of several bodies is the mean of what each body that sees three of
+    its points predicts (the per-segment, "six degrees of freedom" estimate), else the
+    first prediction is kept. Returns P.
+    """
+    index = {n: i for i, n in enumerate(model.point_names)}
+    known = np.isfinite(P).all(axis=1)
+    for _ in range(max(1, len(model.shapes))):
+        votes = {}
+        for bname, shape in model.shapes.items():
+            members = model.bodies[bname]
+            cols = [k for k, n in enumerate(members) if n in index]
+            rows = np.array([index[members[k]] for k in cols], int)
+            ok = known[rows]
+            if ok.sum() >= 3 and not ok.all():
+                mapped = _rigid_map(shape[cols][ok], P[rows[ok]], shape[cols][~ok])
+                for r, x in zip(rows[~ok], mapped):
+                    votes.setdefault(int(r), []).append(x)
+        if not votes:
+            break
+        for r, xs in votes.items():
+            P[r] = np.mean(xs, axis=0) if average else xs[0]
+            known[r] = True
+    return P
+
+
+def _rigid_map(ref, cur, points):
+    """Map `points` (k, 3) by the rigid motion that best takes `ref` to `cur` (Kabsch)."""
+    ca, cb = ref.mean(axis=0), cur.mean(axis=0)
+    u, _, vt = np.linalg.svd((cur - cb).T @ (ref - ca))
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    R = u @ np.diag([1.0, 1.0, d]) @ vt
+    return cb + (points - ca) @ R.T
 
 
 def point_table(model, markers, extra=None):

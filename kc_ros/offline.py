@@ -31,7 +31,7 @@ from kc_ros.conversions import (
 from kc_ros.errors import BagError, FrameError, ParamError
 from kc_ros.metrics import eta, format_eta_table
 from kc_ros.mocap_files import read_mocap
-from kc_ros.model import load_model, Model
+from kc_ros.model import fill_from_shapes, load_model, Model
 from kc_ros.node import frame_reason, FrameStats
 from kc_ros.params import config_path, load_params, Params
 from kc_ros.pipeline import Pipeline
@@ -857,9 +857,11 @@ def raw_coordinates(model, markers):
     """
     Generalized coordinates from raw markers: marker coordinates and unwrapped raw angles.
 
-    Unmeasured points, and angles that need a missing or unmeasured point, are NaN.
-    For a model without unmeasured points and complete data this is
-    ``kc_ros.study.raw_coordinates``.
+    Unmeasured points (joint centres) are placed per segment from the raw markers by the
+    calibrated body shapes (each body fitted on its own, a point shared by two bodies
+    averaged: the usual inconsistent "six degrees of freedom" estimate); what cannot be
+    placed, and angles that need it, are NaN. For a model without unmeasured points and
+    complete data this is ``kc_ros.study.raw_coordinates``.
 
     Parameters
     ----------
@@ -874,6 +876,13 @@ def raw_coordinates(model, markers):
     dim, n = model.dimension, markers.shape[0]
     Q = np.full((n, model.n_coords), np.nan)
     Q[:, :model.n_markers * dim] = markers[:, :, :dim].reshape(n, -1)
+    if model.unmeasured_names and model.shapes:
+        P = np.full((model.n_points, 3), np.nan)
+        for k in range(n):
+            P[:] = np.nan
+            P[:model.n_markers, :dim] = markers[k, :, :dim]
+            fill_from_shapes(model, P, average=True)
+            Q[k, :model.n_points * dim] = P[:, :dim].ravel()
     cons = model.constraints
     first = model.n_points * dim
     if model.n_angles:

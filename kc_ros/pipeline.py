@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from kc_ros.errors import FrameError, ModelError, ParamError
-from kc_ros.model import calibrate, point_table
+from kc_ros.model import calibrate, fill_from_shapes, point_table
 from kc_ros.params import load_params
 from kc_ros.projector import angle_function, Projector
 from kc_ros.smoother import NewmarkSmoother
@@ -84,15 +84,6 @@ class Estimate:
     converged: bool
     point_status: np.ndarray
     restarted: bool
-
-
-def _rigid_map(ref, cur, points):
-    """Map `points` (k, 3) by the rigid motion that best takes `ref` to `cur` (Kabsch)."""
-    ca, cb = ref.mean(axis=0), cur.mean(axis=0)
-    u, _, vt = np.linalg.svd((cur - cb).T @ (ref - ca))
-    d = np.sign(np.linalg.det(u @ vt)) or 1.0
-    R = u @ np.diag([1.0, 1.0, d]) @ vt
-    return cb + (points - ca) @ R.T
 
 
 def _wrap(x):
@@ -344,22 +335,7 @@ class Pipeline:
         P[:model.n_markers, :dim] = q_star[:self._marker_cols].reshape(-1, dim)
         if dim == 2:
             P[:model.n_markers, 2] = 0.0
-        # Body shapes from calibration: fit each to its known points, place the others;
-        # repeat, so that joint centres found from one body help place the next.
-        index = {n: i for i, n in enumerate(model.point_names)}
-        for _ in range(len(model.shapes)):
-            progress = False
-            for bname, shape in model.shapes.items():
-                rows = [index[n] for n in model.bodies[bname] if n in index]
-                cols = [k for k, n in enumerate(model.bodies[bname]) if n in index]
-                cur = P[rows]
-                ok = np.isfinite(cur).all(axis=1)
-                if ok.sum() >= 3 and not ok.all():
-                    mapped = _rigid_map(shape[cols][ok], cur[ok], shape[cols][~ok])
-                    P[np.array(rows)[~ok]] = mapped
-                    progress = True
-            if not progress:
-                break
+        fill_from_shapes(model, P)
         if not np.isfinite(P).all():
             # Placement rules that this one frame can evaluate (not functional ones).
             simple = {k: r for k, r in model.point_rules.items() if r[0] != 'joint'}
