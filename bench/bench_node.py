@@ -146,14 +146,14 @@ class Receiver:
         rclpy.shutdown(context=self.context)
 
 
-def run_model(label, kind, model_path, rates, seconds, domain):
+def run_model(label, kind, model_path, rates, seconds, domain, qos_depth=10):
     """Start one node for the model, run every rate; return rows of figures."""
     env = _env(domain)
     log = tempfile.TemporaryFile('w+')   # not a pipe: a full pipe would block the node
     node = subprocess.Popen(
         [sys.executable, '-m', 'kc_ros.node', '--ros-args', '--params-file',
          str(ROOT / 'config' / 'kc_node.yaml'), '-p', f'model:={model_path}', '-p',
-         'diagnostics_period:=0.25'], env=env, stderr=log)
+         'diagnostics_period:=0.25', '-p', f'qos_depth:={qos_depth}'], env=env, stderr=log)
     rx = Receiver(domain)
     rows = []
     try:
@@ -202,6 +202,7 @@ def main(argv=None):
     ap.add_argument('--rates', type=float, nargs='+', default=[100.0, 500.0, 1000.0])
     ap.add_argument('--chain-model', default=str(ROOT / 'config' / 'chain40.yaml'),
                     help='model file of the 40-marker chain (default config/chain40.yaml)')
+    ap.add_argument('--qos-depth', type=int, default=10, help="the node's qos_depth")
     ap.add_argument('--domain', type=int, default=200 + os.getpid() % 10,
                     help='ROS_DOMAIN_ID of the four-bar run; +15 for the chain')
     ap.add_argument('--publish', choices=('fourbar', 'chain'), help=argparse.SUPPRESS)
@@ -225,11 +226,13 @@ def main(argv=None):
         else:
             models.append((f'{chain.stem} ({len(names)} markers, 3D)', 'chain', str(chain)))
     print(f'{os.cpu_count()} CPUs; {args.seconds:g} s per rate after {WARMUP:g} s warm-up; '
-          'latency = publication to reception of consistent/coordinates')
+          f'qos_depth {args.qos_depth}; latency = publication to reception of '
+          'consistent/coordinates')
     print(f'{"model":<28}{"rate Hz":>8}{"sent":>7}{"back":>7}{"lost %":>8}{"median ms":>10}'
           f'{"p99 ms":>9}{"node in":>9}{"missed":>8}{"step ms":>9}')
     for i, (label, kind, path) in enumerate(models):
-        for r in run_model(label, kind, path, args.rates, args.seconds, args.domain + 15 * i):
+        for r in run_model(label, kind, path, args.rates, args.seconds, args.domain + 15 * i,
+                           args.qos_depth):
             lost = 100.0 * (r['sent'] - r['got']) / max(r['sent'], 1)
             med, p99 = (np.median(r['lat']), np.percentile(r['lat'], 99)) if r['got'] else \
                 (np.nan, np.nan)

@@ -96,8 +96,11 @@ def report(label, model_name, static, walk, spikes, data, threshold):
             seen = np.isfinite(raw[frames, i]).all(axis=1)
             moved = disp[frames, i][seen]
             dw = (status[frames, i] == DOWNWEIGHTED).sum()
-            print(f'   spike {name} frames {a}-{b}: moved by up to {np.nanmax(moved):.1f} mm '
-                  f'(median {np.nanmedian(moved):.1f}); down-weighted in {dw} of {len(frames)}')
+            rejected = ((status[frames, i] == UNRECOVERABLE) & seen).sum()
+            text = (f'moved by up to {np.nanmax(moved):.1f} mm (median {np.nanmedian(moved):.1f})'
+                    if np.isfinite(moved).any() else 'no estimate')
+            print(f'   spike {name} frames {a}-{b}: {text}; down-weighted in {dw} of '
+                  f'{len(frames)}, rejected and left undetermined in {rejected}')
     print(f'   samples: reconstructed {(status == RECONSTRUCTED).sum()}, unrecoverable '
           f'{(status == UNRECOVERABLE).sum()}, down-weighted {(status == DOWNWEIGHTED).sum()}, '
           f'missing in the file {np.isnan(raw).any(axis=2).sum()}')

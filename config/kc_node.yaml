@@ -11,7 +11,7 @@ kc_node:
     # raw: no projection (smoother only)
     method: kcp
     smoother:
-      gamma: 3.5                # Newmark gamma (eq. 6), dimensionless, >= 1/2; used when cutoff_hz is 0
+      gamma: 3.5                # Newmark gamma (eq. 6), dimensionless, >= 1/2 (cutoff_hz 0)
       beta: 40.0                # Newmark beta (eq. 5), dimensionless, >= (1/2 + gamma)^2 / 4
       cutoff_hz: 0.0            # Hz; > 0 derives gamma and beta from this cut-off and `damping`
       damping: 0.707            # damping ratio of the cut-off pole pair, dimensionless, in (0, 1]
@@ -21,6 +21,16 @@ kc_node:
       tolerance: 1.0e-10        # relative convergence tolerance (times the model length for |dq|,
                                 # its square for |Phi|), dimensionless, > 0
       max_iterations: 50        # position iterations per frame, >= 1
+    outliers:
+      threshold: 0.0            # m; > 0: a marker farther than this from the consistent model is
+                                # down-weighted (weight (threshold / distance)^2, 0 beyond 3
+                                # thresholds) and the frame
+                                # projected again; 0 = off
+      iterations: 3             # reweighting passes per frame, >= 1
+    calibration:
+      frames: 0                 # frames; > 0 calibrates a model with open lengths from the first
+                                # frames of the stream (they are dropped, reason `calibrating`);
+                                # 0 = such a model is refused
     qos_depth: 10               # messages; queue depth of the subscription and publishers, >= 1
                                 # (read-only: fixed when the node starts)
     diagnostics_period: 1.0     # s between /diagnostics messages, > 0

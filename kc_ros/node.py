@@ -38,21 +38,24 @@ from kc_ros.pipeline import Pipeline, RECONSTRUCTED, UNRECOVERABLE
 
 INF = float('inf')
 _INT_MAX = 2**63 - 1
-# Descriptor ranges, never stricter than `validate` (which checks open bounds: penalty > 0)
+# Descriptor ranges: never stricter than `validate` (it checks open bounds)
 _RANGES = {'smoother.gamma': (0.5, INF), 'smoother.beta': (0.25, INF),
            'smoother.cutoff_hz': (0.0, INF), 'smoother.damping': (0.0, 1.0),
            'smoother.max_gap': (0.0, INF), 'projection.penalty': (0.0, INF),
            'projection.tolerance': (0.0, INF), 'diagnostics_period': (0.0, INF),
-           'projection.max_iterations': (1, _INT_MAX), 'qos_depth': (1, _INT_MAX)}
+           'outliers.threshold': (0.0, INF), 'outliers.iterations': (1, _INT_MAX),
+           'calibration.frames': (0, _INT_MAX), 'projection.max_iterations': (1, _INT_MAX),
+           'qos_depth': (1, _INT_MAX)}
 _READ_ONLY = ('qos_depth',)   # the queues are made once
-# Drop reasons always in /diagnostics (CloudFormatError's, the pipeline's, the node's)
+# Drop reasons always listed in /diagnostics
 REASONS = ('point_count', 'fields', 'datatype', 'endianness', 'layout', 'truncated',
-           'all_missing', 'stamp_order', 'internal_error')
+           'all_missing', 'stamp_order', 'calibrating', 'smoother', 'internal_error')
 
 
 def frame_reason(exc):
-    """One-word reason of a dropped frame (CloudFormatError has one; else from the text)."""
-    keys = {'not after': 'stamp_order', 'all markers': 'all_missing', 'shape': 'point_count'}
+    """One-word reason of a dropped frame (from the text if it has no ``reason``)."""
+    keys = {'not after': 'stamp_order', 'all markers': 'all_missing', 'calibrat': 'calibrating',
+            'smoother': 'smoother'}
     return getattr(exc, 'reason', None) or next(
         (r for k, r in keys.items() if k in str(exc)), 'frame')
 
@@ -96,10 +99,9 @@ class FrameStats:
         new_drop, new_err = n_drop - self.reported[0], n_err - self.reported[1]
         self.reported = (n_drop, n_err)
         level, message = 'OK', 'processing' if self.received else 'waiting for markers'
-        if new_err:
-            level, message = 'ERROR', f'{new_err} internal error(s) in the last {period:g} s'
-        elif new_drop:
-            level, message = 'WARN', f'{new_drop} frame(s) dropped in the last {period:g} s'
+        if new_err or new_drop:
+            level = 'ERROR' if new_err else 'WARN'
+            message = f'{new_drop} frame(s) dropped in the last {period:g} s ({new_err} internal)'
         stats = {'level': level, 'message': message, 'frames_received': self.received,
                  'frames_published': self.published, 'frames_dropped': n_drop,
                  'frames_missed': self.missed}
@@ -185,17 +187,14 @@ class KcNode(Node):
         return Params(MappingProxyType(validate(values, source)), source, params_dir)
 
     def _declare_error(self, name, default, exc):
-        """Say which override rclpy refused at declaration, and why."""
+        """The ParamError for an override rclpy refused (a float needs a point: 40.0)."""
         value, (lo, hi) = self._parameter_overrides[name].value, _RANGES.get(name, (0, 0))
-        why = str(exc)
-        if isinstance(exc, TypeRefused):
-            why = f'must be of type {type(default).__name__}' + (
-                ' (write 40.0, not 40)' if isinstance(default, float) else '')
-        elif isinstance(exc, ValueRefused):
+        why = f'must be of type {type(default).__name__}' if isinstance(exc, TypeRefused) \
+            else str(exc)
+        if isinstance(exc, ValueRefused):
             why = f'must be >= {lo}' if hi in (INF, _INT_MAX) else f'must be in [{lo}, {hi}]'
         return ParamError(f'{self.get_fully_qualified_name()}: {name}: {why}, got {value!r}')
 
-    # -- frames -----------------------------------------------------------------------
     def _on_markers(self, msg, info):
         self._stats.received += 1
         self._stats.sequence(info.get('publication_sequence_number'))
@@ -209,14 +208,13 @@ class KcNode(Node):
         except Exception as exc:   # a bug must not stop the stream
             self.get_logger().error(f'internal error: {exc!r}')
             return self._drop('internal_error', msg, exc)
-        header, pub = msg.header, self._pub
+        header, pub, model = msg.header, self._pub, self._pipeline.model
         pub['consistent/markers'].publish(cloud_from_points(est.points, header))
         pub['consistent/velocities'].publish(cloud_from_points(est.point_velocities, header))
         pub['consistent/accelerations'].publish(
             cloud_from_points(est.point_accelerations, header))
-        pub['joint_states'].publish(joint_state_from_estimate(est, self._model, header))
-        pub['consistent/coordinates'].publish(
-            trajectory_from_estimate(est, self._model, header))
+        pub['joint_states'].publish(joint_state_from_estimate(est, model, header))
+        pub['consistent/coordinates'].publish(trajectory_from_estimate(est, model, header))
         self._stats.published += 1
         self._stats.frame(est, ms)
 
@@ -234,7 +232,6 @@ class KcNode(Node):
             stats, self.get_clock().now().to_msg(), self.get_fully_qualified_name(),
             self._sub.topic_name))
 
-    # -- parameters -------------------------------------------------------------------
     def _on_set_parameters(self, parameters):
         changes = {p.name: p.value for p in parameters if p.name in SPEC}
         if not changes:
@@ -267,9 +264,12 @@ def main(argv=None):
 
     """
     argv = sys.argv if argv is None else list(argv)
-    # rclpy's handlers for SIGINT and SIGTERM shut the context down and wake the executor,
-    # so spin ends with ExternalShutdownException (or KeyboardInterrupt) and we clean up.
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.ALL)
+    log = rclpy.logging.get_logger('kc_node')
+    try:   # rclpy's SIGINT and SIGTERM handlers shut the context down: spin ends, we clean up
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.ALL)
+    except Exception as exc:   # a bad --params-file
+        log.error(f'not starting: {exc}')
+        return 2
     node = None
     try:
         ros = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
@@ -277,7 +277,7 @@ def main(argv=None):
         node = KcNode(params_dir=Path(files[-1]).resolve().parent if files else None)
         rclpy.spin(node)
     except KcError as exc:
-        rclpy.logging.get_logger('kc_node').error(f'not starting: {exc}')
+        log.error(f'not starting: {exc}')
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -55,7 +55,8 @@ SPEC = {
                                       'for |dq|, its square for |Phi|), > 0'),
     'projection.max_iterations': (50, 'position iterations per frame, >= 1'),
     'outliers.threshold': (0.0, 'm; > 0: a marker farther than this from the consistent model '
-                                'is down-weighted (Huber weight threshold / distance) and the '
+                                'is down-weighted (weight (threshold / distance)^2, 0 beyond 3 '
+                                'thresholds) and the '
                                 'frame projected again; 0 = off'),
     'outliers.iterations': (3, 'reweighting passes per frame, >= 1'),
     'calibration.frames': (0, 'frames: > 0 calibrates a model with open lengths from the first '

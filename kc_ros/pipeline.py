@@ -118,7 +118,6 @@ class Pipeline:
         self.outlier_threshold = p['outliers.threshold']
         self.outlier_iterations = p['outliers.iterations']
         self.uncalibrated = model
-        self._calibration = []
         self._use_model(model)
         self.reset()
 
@@ -143,12 +142,14 @@ class Pipeline:
     def _collect_calibration(self, t, m):
         """Buffer a frame for calibration from the stream; calibrate when enough are in."""
         self._calibration.append(np.asarray(m, float)[:, :self.model.dimension].copy())
+        self._t = t                     # stamps must increase while collecting too
         n = len(self._calibration)
         if n < self.calibration_frames:
             raise FrameError(f'calibrating the model from the stream: frame {n} of '
                              f'{self.calibration_frames}')
         frames = np.array(self._calibration)
         self._calibration = []
+        self._t = None
         try:
             model, spread = calibrate(self.uncalibrated, frames)
         except ModelError as exc:
@@ -168,6 +169,7 @@ class Pipeline:
         self._qdd = None
         self._lam = None
         self._angle_ref = None
+        self._calibration = []
 
     def _point_partners(self):
         partners = [set() for _ in range(self.model.n_points)]
@@ -300,9 +302,12 @@ class Pipeline:
         Down-weight markers far from the consistent model (iteratively reweighted projection).
 
         A marker whose distance r from its projected position exceeds the threshold c gets
-        the Huber weight c / r, and the frame is projected again, until the weights settle:
-        one bad marker then no longer drags its whole body. Returns the projection and the
-        per-marker factors (None when no marker was down-weighted).
+        the weight (c / r)^2, and 0 beyond 3 c (rejected for this frame), and the frame is
+        projected again, until the weights settle. The weight redescends (the pull w r =
+        c^2 / r of a marker shrinks as it goes farther), so a spike no longer drags its
+        body; Huber's c / r would keep a constant pull c, a few millimetres of drag per
+        spike (measured on the synthetic chain: 3.6 mm for a 50 mm spike). Returns the
+        projection and the per-marker factors (None when no marker was down-weighted).
         """
         dim, c = self.model.dimension, self.outlier_threshold
         factors = np.ones(self.model.n_markers)
@@ -310,7 +315,8 @@ class Pipeline:
         for _ in range(self.outlier_iterations):
             P = proj.q[:self._marker_cols].reshape(-1, dim)
             r = np.linalg.norm(P - X, axis=1)
-            new = np.where(seen & (r > c), c / np.where(r > 0, r, 1.0), 1.0)
+            new = np.where(r > c, (c / np.where(r > 0, r, 1.0)) ** 2, 1.0)
+            new = np.where(seen & (r <= 3.0 * c), new, np.where(seen, 0.0, 1.0))
             if np.allclose(new, factors, rtol=1e-3, atol=1e-6):
                 break
             factors = new
@@ -373,6 +379,10 @@ class Pipeline:
             status[:model.n_markers][down] = DOWNWEIGHTED
         free_pts = proj.free[:self._n_pc].reshape(n_pts, dim).any(axis=1)
         status[free_pts] = UNRECOVERABLE
+        if proj.free.any():
+            # What the constraints do not determine is unknown: NaN, not the warm start.
+            # (The stream state keeps the finite values for the next frame's start.)
+            q, qd, qdd = (np.where(proj.free, np.nan, x) for x in (q, qd, qdd))
 
         def pts(x):
             P = np.zeros((n_pts, 3))

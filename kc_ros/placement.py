@@ -26,6 +26,8 @@ import numpy as np
 from kc_ros.errors import ModelError
 
 RULE_KEYS = ('between', 'at', 'mean', 'origin', 'x', 'y', 'offset', 'scale', 'joint')
+# The keys of each kind of rule (the first one names the kind).
+KINDS = (('between', 'at'), ('mean',), ('origin', 'x', 'y', 'offset', 'scale'), ('joint',))
 
 
 def _names(source, key, value, known, at_least=1):
@@ -58,6 +60,15 @@ def parse_rule(source, key, rule, known, bodies):
     bad = sorted(set(rule) - set(RULE_KEYS))
     if bad:
         raise ModelError(f'{source}: {key}.{bad[0]}: unknown key (valid: {", ".join(RULE_KEYS)})')
+    kinds = [k for k in KINDS if k[0] in rule]
+    if len(kinds) > 1:
+        raise ModelError(f'{source}: {key}.{kinds[1][0]}: one rule per point, and '
+                         f'`{kinds[0][0]}` is given too')
+    if kinds:
+        stray = sorted(set(rule) - set(kinds[0]))
+        if stray:
+            raise ModelError(f'{source}: {key}.{stray[0]}: not a key of a `{kinds[0][0]}` rule '
+                             f'(its keys: {", ".join(kinds[0])})')
     if 'between' in rule:
         ab = _names(source, f'{key}.between', rule['between'], known, 2)
         if len(ab) != 2:
@@ -76,14 +87,18 @@ def parse_rule(source, key, rule, known, bodies):
                 raise ModelError(f'{source}: {key}.{part}: is required with `origin`')
         scale = None
         if 'scale' in rule:
-            scale = _names(source, f'{key}.scale', rule['scale'], known, 2)[:2]
+            scale = _names(source, f'{key}.scale', rule['scale'], known, 2)
+            if len(scale) != 2:
+                raise ModelError(f'{source}: {key}.scale: must name exactly two points (their '
+                                 f'distance scales the offset), got {list(scale)}')
         return ('frame', _names(source, f'{key}.origin', rule['origin'], known),
                 _names(source, f'{key}.x', rule['x'], known),
                 _names(source, f'{key}.y', rule['y'], known),
                 _floats(source, f'{key}.offset', rule['offset'], 3), scale)
     if 'joint' in rule:
         pair = rule['joint']
-        if not isinstance(pair, (list, tuple)) or len(pair) != 2 or pair[0] == pair[1]:
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2 \
+                or not all(isinstance(b, str) for b in pair) or pair[0] == pair[1]:
             raise ModelError(f'{source}: {key}.joint: must name two different bodies, '
                              f'got {pair!r}')
         for b in pair:

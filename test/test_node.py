@@ -22,7 +22,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-from rcl_interfaces.srv import GetParameters, SetParameters
+from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -34,6 +34,7 @@ from trajectory_msgs.msg import JointTrajectory
 import yaml
 
 from kc_ros import load_model, load_params, Pipeline
+from kc_ros.params import SPEC
 from kc_ros.benchmark import make_fourbar_trial
 from kc_ros.conversions import (cloud_from_points, estimate_arrays_from_trajectory,
                                 markers_from_cloud, stamp_from_ns, stamp_to_ns, stamp_to_sec)
@@ -187,6 +188,8 @@ class Graph:
             DiagnosticArray, '/diagnostics', self._on_diagnostics, QoSProfile(depth=100)))
         self.set_client = self.node.create_client(SetParameters, f'{ns}/kc_node/set_parameters')
         self.get_client = self.node.create_client(GetParameters, f'{ns}/kc_node/get_parameters')
+        self.describe_client = self.node.create_client(DescribeParameters,
+                                                       f'{ns}/kc_node/describe_parameters')
 
     @property
     def coordinates(self):
@@ -512,6 +515,44 @@ def test_set_model_reloads_it(shared, trial, tmp_path):
         assert shared.set_params({'model': 'fourbar.yaml'})[0].successful
 
 
+def test_parameters_declared_with_descriptors(shared):
+    request = DescribeParameters.Request(names=list(SPEC))
+    descriptors = shared.call(shared.describe_client, request).descriptors
+    assert [d.name for d in descriptors] == list(SPEC)
+    for d in descriptors:
+        assert d.description == SPEC[d.name][1]
+    by_name = {d.name: d for d in descriptors}
+    gamma = by_name['smoother.gamma'].floating_point_range[0]
+    assert (gamma.from_value, gamma.to_value) == (0.5, float('inf'))
+    assert by_name['qos_depth'].integer_range[0].from_value == 1
+    assert by_name['qos_depth'].read_only and not by_name['smoother.gamma'].read_only
+
+
+def test_calibration_from_the_stream(shared, trial, tmp_path):
+    """A model with open lengths: the first calibration.frames frames calibrate it."""
+    data = yaml.safe_load((ROOT / 'config' / 'fourbar.yaml').read_text())
+    data['links'][1][2] = None   # the coupler length is calibrated
+    path = tmp_path / 'open.yaml'
+    path.write_text(yaml.safe_dump(data))
+    before = shared.diagnostics_after()
+    assert shared.set_params({'calibration.frames': 10})[0].successful
+    try:
+        result, = shared.set_params({'model': str(path)})
+        assert result.successful, result.reason
+        frames = clouds(trial[:30], stream_start(30))
+        for cloud in frames[:10]:
+            shared.send_bad(cloud, 'calibrating')
+        for cloud in frames[10:]:
+            shared.send(cloud)
+        check_stream(shared, frames[10:], offline(frames, {'calibration.frames': 10,
+                                                           'model': str(path)}), path)
+        after = shared.diagnostics_after()
+        assert after['dropped.calibrating'] - before['dropped.calibrating'] == 10
+    finally:
+        assert shared.set_params({'model': 'fourbar.yaml'})[0].successful
+        assert shared.set_params({'calibration.frames': 0})[0].successful
+
+
 @pytest.mark.parametrize('name, value, says', [
     ('smoother.beta', 1.0, 'smoother.beta: 1.0 is outside the stability region'),
     ('smoother.gamma', 0.3, 'smoother.gamma out of range'),
@@ -549,6 +590,19 @@ def test_invalid_parameters_refused_at_start(tmp_path, override, says):
     stderr = proc.stderr()
     assert says in stderr
     assert 'Traceback' not in stderr
+
+
+def test_parameters_file_documents_every_parameter():
+    """config/kc_node.yaml: every parameter of SPEC at its default, each with a comment."""
+    assert load_params(PARAMS_FILE).as_dict() == {k: v[0] for k, v in SPEC.items()}
+    lines = PARAMS_FILE.read_text().splitlines()
+    section = yaml.safe_load(PARAMS_FILE.read_text())['kc_node']['ros__parameters']
+    leaves = [k for k, v in section.items() if not isinstance(v, dict)] + \
+        [k for v in section.values() if isinstance(v, dict) for k in v]
+    assert len(leaves) == len(SPEC)
+    for key in leaves:
+        row = next(i for i, ln in enumerate(lines) if ln.strip().startswith(f'{key}:'))
+        assert '#' in lines[row] or lines[row - 1].strip().startswith('#'), key
 
 
 # -- names and shutdown ---------------------------------------------------------------------
