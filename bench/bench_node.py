@@ -12,7 +12,8 @@ the frame's coordinates (matched by stamp), plus the node's own counts from
 publication sequence numbers: frames its subscription queue of depth
 qos_depth discarded, or the transport lost). Models: the four-bar, and a 3D
 model of 40 markers from ``config/chain40.yaml`` (skipped with a message if
-the file is missing).
+the file is missing). "step ms" is the node's mean compute time per frame
+(conversion and Pipeline.step) since it started, from /diagnostics.
 
     python bench/bench_node.py [--seconds 5] [--rates 100 500 1000] [--chain-model FILE]
 

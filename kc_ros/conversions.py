@@ -39,8 +39,7 @@ class CloudFormatError(FrameError):
     """
 
     def __init__(self, reason, message):
-        super().__init__(message)
-        self.reason = reason
+        super().__init__(message, reason)
 
 
 @lru_cache(maxsize=64)

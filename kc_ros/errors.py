@@ -14,7 +14,18 @@ class ParamError(KcError):
 
 
 class FrameError(KcError):
-    """An input frame cannot be used; the message says why."""
+    """
+    An input frame cannot be used; the message says why, ``reason`` in one word.
+
+    Reasons of the pipeline: ``'time'``, ``'stamp_order'``, ``'shape'``,
+    ``'all_missing'``, ``'calibrating'``, ``'smoother'``; of message conversion
+    (`kc_ros.conversions.CloudFormatError`): ``'point_count'``, ``'fields'``,
+    ``'datatype'``, ``'endianness'``, ``'layout'``, ``'truncated'``.
+    """
+
+    def __init__(self, message, reason='frame'):
+        super().__init__(message)
+        self.reason = reason
 
 
 class BagError(KcError):

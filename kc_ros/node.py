@@ -7,14 +7,12 @@ every ``set_parameters``. ``kc_node --ros-args --params-file config/kc_node.yaml
 status 0 after Ctrl-C or SIGTERM, 2 for invalid parameters or model.
 """
 
-import math
 from pathlib import Path
 import sys
 import time
 from types import MappingProxyType
 
 from diagnostic_msgs.msg import DiagnosticArray
-import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
@@ -34,7 +32,8 @@ from kc_ros.conversions import (cloud_from_points, diagnostics_from_stats,
 from kc_ros.errors import FrameError, KcError, ParamError
 from kc_ros.model import load_model
 from kc_ros.params import Params, SPEC, validate
-from kc_ros.pipeline import Pipeline, RECONSTRUCTED, UNRECOVERABLE
+from kc_ros.pipeline import Pipeline
+from kc_ros.stats import frame_reason, FrameStats
 
 INF = float('inf')
 _INT_MAX = 2**63 - 1
@@ -47,77 +46,6 @@ _RANGES = {'smoother.gamma': (0.5, INF), 'smoother.beta': (0.25, INF),
            'calibration.frames': (0, _INT_MAX), 'projection.max_iterations': (1, _INT_MAX),
            'qos_depth': (1, _INT_MAX)}
 _READ_ONLY = ('qos_depth',)   # the queues are made once
-# Drop reasons always listed in /diagnostics
-REASONS = ('point_count', 'fields', 'datatype', 'endianness', 'layout', 'truncated',
-           'all_missing', 'stamp_order', 'calibrating', 'smoother', 'internal_error')
-
-
-def frame_reason(exc):
-    """One-word reason of a dropped frame (from the text if it has no ``reason``)."""
-    keys = {'not after': 'stamp_order', 'all markers': 'all_missing', 'calibrat': 'calibrating',
-            'smoother': 'smoother'}
-    return getattr(exc, 'reason', None) or next(
-        (r for k, r in keys.items() if k in str(exc)), 'frame')
-
-
-class FrameStats:
-    """Counters of the stream since the node started, published on /diagnostics."""
-
-    def __init__(self):
-        self.received = self.published = self.missed = self.restarts = self.changes = 0
-        self.n_ok = self.not_converged = self.iterations_sum = 0
-        self.dropped = dict.fromkeys(REASONS, 0)
-        self.last, self._seq, self.reported = None, None, (0, 0)   # (drops, errors) reported
-        self.res_max, self.ms_sum, self.ms_max = [0.0] * 3, 0.0, 0.0
-
-    def sequence(self, seq):
-        """
-        Count frames lost in transport or discarded by the full queue: sequence number gaps.
-
-        Neither rclpy nor Fast DDS report the queue's discards. One publisher per topic is
-        assumed (a number that goes back restarts the count); None (unsupported) is ignored.
-
-        """
-        if seq is not None and self._seq is not None and seq > self._seq:
-            self.missed += seq - self._seq - 1
-        self._seq = seq if seq is not None else self._seq
-
-    def frame(self, est, ms):
-        """Account one processed frame (its `Estimate`, compute time in ms)."""
-        res = (est.residual, est.velocity_residual, est.acceleration_residual)
-        self.res_max = [max(m, r) if math.isfinite(r) else m for m, r in zip(self.res_max, res)]
-        self.last = (res, int(est.iterations), ms, int(np.sum(est.point_status == RECONSTRUCTED)),
-                     int(np.sum(est.point_status == UNRECOVERABLE)))
-        self.n_ok, self.iterations_sum = self.n_ok + 1, self.iterations_sum + est.iterations
-        self.not_converged += not est.converged
-        self.restarts += bool(est.restarted)
-        self.ms_sum, self.ms_max = self.ms_sum + ms, max(self.ms_max, ms)
-
-    def report(self, period):
-        """Ordered statistics for `diagnostics_from_stats` (level, message, key-values)."""
-        n_drop, n_err = sum(self.dropped.values()), self.dropped['internal_error']
-        new_drop, new_err = n_drop - self.reported[0], n_err - self.reported[1]
-        self.reported = (n_drop, n_err)
-        level, message = 'OK', 'processing' if self.received else 'waiting for markers'
-        if new_err or new_drop:
-            level = 'ERROR' if new_err else 'WARN'
-            message = f'{new_drop} frame(s) dropped in the last {period:g} s ({new_err} internal)'
-        stats = {'level': level, 'message': message, 'frames_received': self.received,
-                 'frames_published': self.published, 'frames_dropped': n_drop,
-                 'frames_missed': self.missed}
-        stats.update({f'dropped.{k}': v for k, v in self.dropped.items()})
-        res, its, ms, n_rec, n_unr = self.last or ((math.nan,) * 3, 0, math.nan, 0, 0)
-        for i, kind in enumerate(('position', 'velocity', 'acceleration')):
-            stats[f'residual.{kind}.last'] = f'{res[i]:.3e}'
-            stats[f'residual.{kind}.max'] = f'{self.res_max[i]:.3e}'
-        n = max(self.n_ok, 1)
-        stats.update({'iterations.last': its, 'iterations.mean': f'{self.iterations_sum / n:.3f}',
-                      'not_converged': self.not_converged, 'compute_ms.last': f'{ms:.3f}',
-                      'compute_ms.mean': f'{self.ms_sum / n:.3f}',
-                      'compute_ms.max': f'{self.ms_max:.3f}', 'points.reconstructed': n_rec,
-                      'points.unrecoverable': n_unr, 'smoother_restarts': self.restarts,
-                      'parameter_changes': self.changes})
-        return stats
 
 
 class KcNode(Node):
@@ -209,7 +137,8 @@ class KcNode(Node):
             self.get_logger().error(f'internal error: {exc!r}')
             return self._drop('internal_error', msg, exc)
         header, pub, model = msg.header, self._pub, self._pipeline.model
-        pub['consistent/markers'].publish(cloud_from_points(est.points, header))
+        pub['consistent/markers'].publish(cloud_from_points(est.points, header,
+                                                            status=est.point_status))
         pub['consistent/velocities'].publish(cloud_from_points(est.point_velocities, header))
         pub['consistent/accelerations'].publish(
             cloud_from_points(est.point_accelerations, header))

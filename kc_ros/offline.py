@@ -32,7 +32,7 @@ from kc_ros.errors import BagError, FrameError, ParamError
 from kc_ros.metrics import eta, format_eta_table
 from kc_ros.mocap_files import read_mocap
 from kc_ros.model import fill_from_shapes, load_model, Model
-from kc_ros.node import frame_reason, FrameStats
+from kc_ros.stats import frame_reason, FrameStats
 from kc_ros.params import config_path, load_params, Params
 from kc_ros.pipeline import Pipeline
 from kc_ros.smoother import WARMUP
@@ -103,6 +103,9 @@ class FrameEncoder:
         self._cloud_middle = (struct.pack('<III', 1, n_points, 3) + fields
                               + struct.pack('<?xxxII', False, 24, 24 * n_points))
         self._cloud_bytes = 24 * n_points
+        fields += _cdr_string('status', 0) + struct.pack('<IBxxxI', 24, 2, 1)   # UINT8
+        self._status_middle = (struct.pack('<III', 1, n_points, 4) + fields
+                               + struct.pack('<?xxxII', False, 32, 32 * n_points))
         self._headers = {}  # frame_id -> (frame_id CDR, length)
         self._tails = {}    # (kind, body offset after the header) -> constant parts
 
@@ -122,6 +125,21 @@ class FrameEncoder:
             raise ValueError(f'points must have {self._cloud_bytes // 24} rows')
         dense = b'\x01' if np.isfinite(points).all() else b'\x00'
         return b''.join((_ENCAPSULATION, head, _pad(len(head), 4), self._cloud_middle,
+                         struct.pack('<I', len(data)), data, dense))
+
+    def status_cloud(self, head, points, status):
+        """The cloud of ``cloud`` plus a UINT8 field ``status`` (point_step 32), as
+        ``kc_ros.conversions.cloud_from_points(..., status=...)`` builds it."""
+        points = np.asarray(points, dtype='<f8')
+        if points.shape[0] * 24 != self._cloud_bytes:
+            raise ValueError(f'points must have {self._cloud_bytes // 24} rows')
+        padded = np.zeros((points.shape[0], 4), '<f8')
+        padded[:, :3] = points
+        raw = padded.view(np.uint8).reshape(points.shape[0], 32)
+        raw[:, 24] = np.asarray(status).astype(np.uint8)
+        data = raw.tobytes()
+        dense = b'\x01' if np.isfinite(points).all() else b'\x00'
+        return b''.join((_ENCAPSULATION, head, _pad(len(head), 4), self._status_middle,
                          struct.pack('<I', len(data)), data, dense))
 
     def _f64_sequence(self, values, offset):
@@ -534,7 +552,7 @@ class _Run:
             return self._drop('internal_error', repr(exc), stamp_ns)
         enc = self.encoder
         head = enc.header(stamp_ns, msg.frame_id)
-        out = [('/consistent/markers', enc.cloud(head, est.points)),
+        out = [('/consistent/markers', enc.status_cloud(head, est.points, est.point_status)),
                ('/consistent/velocities', enc.cloud(head, est.point_velocities)),
                ('/consistent/accelerations', enc.cloud(head, est.point_accelerations)),
                ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd)),

@@ -146,7 +146,7 @@ class Pipeline:
         n = len(self._calibration)
         if n < self.calibration_frames:
             raise FrameError(f'calibrating the model from the stream: frame {n} of '
-                             f'{self.calibration_frames}')
+                             f'{self.calibration_frames}', 'calibrating')
         frames = np.array(self._calibration)
         self._calibration = []
         self._t = None
@@ -154,11 +154,12 @@ class Pipeline:
             model, spread = calibrate(self.uncalibrated, frames)
         except ModelError as exc:
             raise FrameError(f'calibration from the stream failed, collecting again: '
-                             f'{exc}') from None
+                             f'{exc}', 'calibrating') from None
         self._use_model(model)
         self.calibration_spread = spread
         raise FrameError(f'calibrated the model from {n} frames (distance SD median '
-                         f'{np.nanmedian(spread) * 1e3:.2f} mm)')
+                         f'{np.nanmedian(spread) * 1e3:.2f} mm)',
+                         'calibrating')
 
     def reset(self):
         """Forget the stream (the model and parameters stay)."""
@@ -187,14 +188,16 @@ class Pipeline:
         try:
             t = float(t)
         except (TypeError, ValueError):
-            raise FrameError(f'time {t!r} is not a number') from None
+            raise FrameError(f'time {t!r} is not a number', 'time') from None
         if not math.isfinite(t):
-            raise FrameError(f'time {t!r} is not finite')
+            raise FrameError(f'time {t!r} is not finite', 'time')
         if self._t is not None and t <= self._t:
-            raise FrameError(f'stamp {t:.9f} s is not after the previous frame ({self._t:.9f} s)')
+            raise FrameError(f'stamp {t:.9f} s is not after the previous frame '
+                             f'({self._t:.9f} s)', 'stamp_order')
         m = np.asarray(markers, float)
         if m.ndim != 2 or m.shape[0] != model.n_markers or m.shape[1] not in (model.dimension, 3):
-            raise FrameError(f'markers must have shape ({model.n_markers}, 3), got {m.shape}')
+            raise FrameError(f'markers must have shape ({model.n_markers}, 3), got {m.shape}',
+                             'shape')
         return t, m
 
     def step(self, t, markers, weights=None):
@@ -230,7 +233,7 @@ class Pipeline:
             weights = np.asarray(weights, float).reshape(model.n_markers)
             seen &= weights > 0
         if not seen.any():
-            raise FrameError('all markers missing')
+            raise FrameError('all markers missing', 'all_missing')
         restart = self._t is None or (t - self._t) > self.max_gap
         h = 0.0 if self._t is None else t - self._t
 
@@ -270,7 +273,7 @@ class Pipeline:
         try:
             v, a = self.smoother.step(h, q_in)
         except ParamError as exc:      # e.g. a cut-off above this frame interval's Nyquist
-            raise FrameError(str(exc)) from None
+            raise FrameError(str(exc), 'smoother') from None
         proj = self.projector.project(q_in if self.projector.method != 'raw' else
                                       np.where(measured, q_in, np.nan),
                                       v.copy(), a.copy(), w, q_start=q_in)

@@ -87,12 +87,20 @@ def stamp_ns(msg):
 
 
 def cloud_array(msg):
-    """(n, 3) float64 of a decoded cloud written by kc_ros (float64 x, y, z, no padding)."""
-    assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
-        ('x', 0, 8, 1), ('y', 8, 8, 1), ('z', 16, 8, 1)]
-    assert (msg.height, msg.point_step, msg.row_step) == (1, 24, 24 * msg.width)
+    """
+    (n, 3) float64 of a decoded cloud written by kc_ros: float64 x, y, z, no padding, or
+    (consistent/markers) with a UINT8 status after z and point_step 32.
+    """
+    fields = [(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
+    xyz = [('x', 0, 8, 1), ('y', 8, 8, 1), ('z', 16, 8, 1)]
+    assert fields in (xyz, xyz + [('status', 24, 2, 1)])
+    step = 24 if len(fields) == 3 else 32
+    assert (msg.height, msg.point_step, msg.row_step) == (1, step, step * msg.width)
     assert msg.is_bigendian is False
-    return np.frombuffer(bytes(msg.data), '<f8').reshape(msg.width, 3)
+    raw = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.width, step)
+    if step == 32:
+        assert (raw[:, 24] <= 4).all() and not raw[:, 25:].any()
+    return raw[:, :24].copy().view('<f8').reshape(msg.width, 3)
 
 
 def run(capsys, *argv):
@@ -335,7 +343,8 @@ def test_frame_encoder_bytes_decode_like_conversions(tmp_path):
     path = tmp_path / 'enc.mcap'
     written = []
     with BagWriter(path) as bag:
-        for topic, kind in (('/c', PointCloud2), ('/t', JointTrajectory), ('/j', JointState)):
+        for topic, kind in (('/c', PointCloud2), ('/s', PointCloud2), ('/t', JointTrajectory),
+                            ('/j', JointState)):
             bag.add_topic(topic, kind)
         for k, frame_id in enumerate(['', 'w', 'wo', 'wor', 'worl', 'world', 'mocap_lab7',
                                       'ü-frame']):
@@ -350,7 +359,10 @@ def test_frame_encoder_bytes_decode_like_conversions(tmp_path):
                                          qd=rng.normal(size=model.n_coords),
                                          qdd=rng.normal(size=model.n_coords)))
                 head = enc.header(ns, frame_id)
+                status = rng.integers(0, 5, model.n_points)
                 msgs = {'/c': (enc.cloud(head, points), cloud_from_points(points, header)),
+                        '/s': (enc.status_cloud(head, points, status),
+                               cloud_from_points(points, header, status=status)),
                         '/t': (enc.trajectory(head, est.q, est.qd, est.qdd),
                                trajectory_from_estimate(est, model, header)),
                         '/j': (enc.joint_state(head, est.q, est.qd),
@@ -360,14 +372,15 @@ def test_frame_encoder_bytes_decode_like_conversions(tmp_path):
                     bag.write_serialized(topic, data, len(written))   # log time: order
                     written.append((topic, want))
     got = decoded(path)
-    index = {t: 0 for t in ('/c', '/t', '/j')}
+    index = {t: 0 for t in ('/c', '/s', '/t', '/j')}
     for topic, want in written:
         msg = got[topic][index[topic]][0]
         index[topic] += 1
         assert stamp_ns(msg) == stamp_ns(want) and msg.header.frame_id == want.header.frame_id
-        if topic == '/c':
+        if topic in ('/c', '/s'):
             assert bytes(msg.data) == bytes(want.data) and msg.is_dense == want.is_dense
             assert (msg.width, msg.row_step) == (want.width, want.row_step)
+            assert [f.name for f in msg.fields] == [f.name for f in want.fields]
         elif topic == '/t':
             assert list(msg.joint_names) == list(want.joint_names)
             for key in ('positions', 'velocities', 'accelerations', 'effort'):

@@ -34,11 +34,11 @@ from trajectory_msgs.msg import JointTrajectory
 import yaml
 
 from kc_ros import load_model, load_params, Pipeline
-from kc_ros.params import SPEC
 from kc_ros.benchmark import make_fourbar_trial
 from kc_ros.conversions import (cloud_from_points, estimate_arrays_from_trajectory,
                                 markers_from_cloud, stamp_from_ns, stamp_to_ns, stamp_to_sec)
 from kc_ros.errors import FrameError
+from kc_ros.params import SPEC
 
 # lark (under rosidl type support) imports the deprecated sre_parse/sre_constants
 pytestmark = pytest.mark.filterwarnings(
@@ -230,8 +230,9 @@ class Graph:
         """Wait until the node's endpoints and services match ours."""
         self.spin_until(lambda: self.pub.get_subscription_count() >= 1
                         and all(s.get_publisher_count() >= 1 for s in self.subs)
-                        and self.set_client.service_is_ready()
-                        and self.get_client.service_is_ready(), timeout, 'the node to match')
+                        and all(c.service_is_ready() for c in (
+                            self.set_client, self.get_client, self.describe_client)),
+                        timeout, 'the node to match')
 
     def diagnostics_after(self, t_ns=None, condition=None, timeout=10.0):
         """First diagnostics generated after t_ns (default now) that satisfies condition."""
@@ -258,17 +259,20 @@ class Graph:
                 return self.coordinates[key][0]
         raise AssertionError(f'no consistent/coordinates for stamp {key} within {timeout} s')
 
-    def send_bad(self, cloud, reason, timeout=20.0):
-        """Publish a bad frame until diagnostics count one more drop for `reason`."""
+    def send_bad(self, cloud, reason, timeout=30.0):
+        """Publish a bad frame until diagnostics count one more drop for `reason`; return those."""
         key = f'dropped.{reason}'
         before = self.diagnostics_after()[key]
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             start = time.time_ns()
             self.publish(cloud)
-            if self.spin_until(lambda: any(d['stamp_ns'] > start and d[key] > before
-                                           for d in self.diagnostics), 3.0, key, fail=False):
-                return
+
+            def counted():
+                return next((d for d in self.diagnostics
+                             if d['stamp_ns'] > start and d[key] > before), None)
+            if self.spin_until(lambda: counted() is not None, 5.0, key, fail=False):
+                return counted()
         raise AssertionError(f'{key} did not increase within {timeout} s')
 
     def call(self, client, request, timeout=10.0):
@@ -321,8 +325,15 @@ def check_stream(graph, frames, expected, model_path=None):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
         for name, field in CLOUD_FIELDS.items():
             cloud = msgs[name][0]
-            assert [f.datatype for f in cloud.fields] == [PointField.FLOAT64] * 3
-            points = np.frombuffer(bytes(cloud.data), '<f8').reshape(-1, 3)
+            types = [f.datatype for f in cloud.fields]
+            if name == 'consistent/markers':     # x, y, z and the per-point status
+                assert types == [PointField.FLOAT64] * 3 + [PointField.UINT8]
+                raw = np.frombuffer(bytes(cloud.data), np.uint8).reshape(-1, 32)
+                np.testing.assert_array_equal(raw[:, 24], est.point_status)
+                points = raw[:, :24].copy().view('<f8')
+            else:
+                assert types == [PointField.FLOAT64] * 3
+                points = np.frombuffer(bytes(cloud.data), '<f8').reshape(-1, 3)
             np.testing.assert_allclose(points, getattr(est, field), rtol=0, atol=1e-12)
         joints = msgs['joint_states'][0]
         assert tuple(joints.name) == model.angle_names
@@ -457,7 +468,9 @@ def test_bad_frame_is_dropped_and_counted(shared, trial, case):
     shared.send(first)
     markers = markers_from_cloud(bad, 2)
     bad = make(markers, bad.header, stamp_to_ns(first.header.stamp))
-    shared.send_bad(bad, reason)
+    diagnostics = shared.send_bad(bad, reason)
+    assert diagnostics['level'] == b'\x01'   # WARN
+    assert 'dropped' in diagnostics['message']
     coords = shared.send(good)            # the next good frame is processed normally
     assert coords.header.frame_id == FRAME_ID
     assert all(np.isfinite(estimate_arrays_from_trajectory(coords)[1]))
@@ -589,6 +602,17 @@ def test_invalid_parameters_refused_at_start(tmp_path, override, says):
         proc.kill()
     stderr = proc.stderr()
     assert says in stderr
+    assert 'Traceback' not in stderr
+
+
+def test_unreadable_parameters_file_refused_at_start(tmp_path):
+    proc = NodeProcess(tmp_path, new_domain(), params_file=tmp_path / 'missing.yaml')
+    try:
+        assert proc.wait() == 2
+    finally:
+        proc.kill()
+    stderr = proc.stderr()
+    assert "Couldn't parse params file" in stderr and 'missing.yaml' in stderr
     assert 'Traceback' not in stderr
 
 
