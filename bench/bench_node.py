@@ -203,7 +203,7 @@ def main(argv=None):
     ap.add_argument('--rates', type=float, nargs='+', default=[100.0, 500.0, 1000.0])
     ap.add_argument('--chain-model', default=str(ROOT / 'config' / 'chain40.yaml'),
                     help='model file of the 40-marker chain (default config/chain40.yaml)')
-    ap.add_argument('--qos-depth', type=int, default=10, help="the node's qos_depth")
+    ap.add_argument('--qos-depth', type=int, default=100, help="the node's qos_depth")
     ap.add_argument('--domain', type=int, default=200 + os.getpid() % 10,
                     help='ROS_DOMAIN_ID of the four-bar run; +15 for the chain')
     ap.add_argument('--publish', choices=('fourbar', 'chain'), help=argparse.SUPPRESS)

@@ -31,6 +31,6 @@ kc_node:
       frames: 0                 # frames; > 0 calibrates a model with open lengths from the first
                                 # frames of the stream (they are dropped, reason `calibrating`);
                                 # 0 = such a model is refused
-    qos_depth: 10               # messages; queue depth of the subscription and publishers, >= 1
+    qos_depth: 100              # messages; queue depth of the subscription and publishers, >= 1
                                 # (read-only: fixed when the node starts)
     diagnostics_period: 1.0     # s between /diagnostics messages, > 0

@@ -7,6 +7,7 @@ every ``set_parameters``. ``kc_node --ros-args --params-file config/kc_node.yaml
 status 0 after Ctrl-C or SIGTERM, 2 for invalid parameters or model.
 """
 
+import gc
 from pathlib import Path
 import sys
 import time
@@ -72,6 +73,7 @@ class KcNode(Node):
             self._params = self._declare(params_dir)
             self._model = load_model(self._params.model_path())
             self._pipeline = Pipeline(self._model, self._params)
+            self._pipeline.warm_up()
         except BaseException:
             self.destroy_node()
             raise
@@ -170,6 +172,7 @@ class KcNode(Node):
             model = self._model if params['model'] == self._params['model'] else \
                 load_model(params.model_path())
             pipeline = Pipeline(model, params)
+            pipeline.warm_up()
         except KcError as exc:
             self.get_logger().warning(f'rejected parameters {changes}: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
@@ -204,6 +207,11 @@ def main(argv=None):
         ros = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
         files = [v for a, v in zip(ros, ros[1:]) if a == '--params-file']
         node = KcNode(params_dir=Path(files[-1]).resolve().parent if files else None)
+        # Everything built so far (modules, kernels, the model) lives for the whole run:
+        # keep it out of the collector's generations, whose full passes over it would
+        # otherwise pause the stream for tens of milliseconds now and then.
+        gc.collect()
+        gc.freeze()
         rclpy.spin(node)
     except KcError as exc:
         log.error(f'not starting: {exc}')

@@ -62,7 +62,7 @@ SPEC = {
     'calibration.frames': (0, 'frames: > 0 calibrates a model with open lengths from the first '
                               'frames of the stream (they are dropped, reason calibrating); '
                               '0 = such a model is refused'),
-    'qos_depth': (10, 'queue depth of the subscription and the publishers, >= 1'),
+    'qos_depth': (100, 'queue depth of the subscription and the publishers, >= 1'),
     'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
 }
 _INTS = ('projection.max_iterations', 'qos_depth', 'outliers.iterations')

@@ -172,6 +172,24 @@ class Pipeline:
         self._angle_ref = None
         self._calibration = []
 
+    def warm_up(self):
+        """
+        Run the compiled kernels once on a dummy frame, then leave the stream as it was.
+
+        The kernels are loaded (or compiled, the first time ever) on first use, which takes
+        about half a second: a live node calls this before it subscribes, so that its first
+        frames are not lost.
+        """
+        if self.projector is None:
+            return
+        q = np.random.default_rng(0).standard_normal(self.model.n_coords)
+        self._angles(q)
+        try:
+            self.projector.project(q, np.zeros_like(q), np.zeros_like(q),
+                                   np.ones_like(q), q_start=q)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            pass    # a dummy frame may well not project; compiling was the point
+
     def _point_partners(self):
         partners = [set() for _ in range(self.model.n_points)]
         for ia, ib in self.model.pairs:
