@@ -123,8 +123,9 @@ def _run(args):
               f'{trial.rate_hz:g} Hz from {args.source} ({100 * trial.missing_fraction:.1f} % '
               f'missing): {", ".join(trial.marker_names)}')
     elif args.command == 'plot':
-        out = offline.plot(args.input, args.coordinates, args.output, model=args.model,
-                           params=args.params, input_topic=args.input_topic)
+        from kc_ros.plotting import plot
+        out = plot(args.input, args.coordinates, args.output, model=args.model,
+                   params=args.params, input_topic=args.input_topic)
         print(f'{out}: written')
     elif args.command == 'calibrate':
         _calibrate(args)

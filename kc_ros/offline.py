@@ -1,10 +1,11 @@
 """
-The offline side of the bag tool: process, fourbar, score, info, import and plot.
+The offline side of the bag tool: process, fourbar, score, info and import.
 
 Works on ROS 2 MCAP bags through `kc_ros.bagio` and on messages through
 `kc_ros.conversions`, and never creates an rclpy node (`kc_ros.live` does
-the live graph). `process` runs the node's per-frame path, frame by frame:
-``t = header.stamp`` in seconds, ``markers_from_cloud``, ``Pipeline.step``,
+the live graph; `kc_ros.plotting` draws, `kc_ros.cdr` encodes). `process`
+runs the node's per-frame path, frame by frame: ``t = header.stamp`` in
+seconds, ``markers_from_cloud``, ``Pipeline.step``,
 the node's output topics, so live and offline results for the same input
 are identical. Bags are streamed, never loaded whole.
 """
@@ -13,25 +14,24 @@ from dataclasses import dataclass, field
 import json
 import math
 from pathlib import Path
-import struct
 import sys
 import time
 from types import SimpleNamespace
-from typing import NamedTuple
 
 import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 
 from kc_ros.bagio import BagReader, BagWriter
-from kc_ros.benchmark import central_differences, make_fourbar_trial, PATTERNS
+from kc_ros.cdr import _Cloud, cloud_from_cdr, FrameEncoder
+from kc_ros.benchmark import make_fourbar_trial, PATTERNS
 from kc_ros.conversions import (
     diagnostics_from_stats, estimate_arrays_from_trajectory,
     markers_from_cloud, NS_PER_S, stamp_from_ns, stamp_to_ns, stamp_to_sec)
 from kc_ros.errors import BagError, FrameError, ParamError
 from kc_ros.metrics import eta, format_eta_table
 from kc_ros.mocap_files import read_mocap
-from kc_ros.model import fill_from_shapes, load_model, Model
+from kc_ros.model import load_model, Model
 from kc_ros.stats import frame_reason, FrameStats
 from kc_ros.params import config_path, load_params, Params
 from kc_ros.pipeline import Pipeline
@@ -49,232 +49,6 @@ OUTPUT_TOPICS = {'/consistent/markers': CLOUD, '/consistent/velocities': CLOUD,
 TRUTH_TOPICS = {'/truth/markers': CLOUD, '/truth/velocities': CLOUD,
                 '/truth/accelerations': CLOUD, '/truth/coordinates': TRAJECTORY}
 NODE_NAME = 'kc_node'
-
-
-# -- CDR of the output messages --------------------------------------------------------
-# The per-frame messages are written straight to CDR (little endian, plain CDR as
-# rmw_fastrtps writes it; alignment counted from after the 4-byte encapsulation header;
-# an empty sequence is not aligned) instead of building rclpy messages and calling
-# serialize_message: 5-10 times faster per message. test_bag.py decodes every kind with
-# rclpy and with mcap_ros2 against messages built by kc_ros.conversions.
-_ENCAPSULATION = b'\x00\x01\x00\x00'
-_FLOAT64 = 8   # PointField.FLOAT64
-
-
-def _pad(offset, align):
-    return b'\x00' * (-offset % align)
-
-
-def _cdr_string(text, offset):
-    """CDR of a string at body offset ``offset`` (4-aligned): length with NUL, bytes, NUL."""
-    data = text.encode() + b'\x00'
-    out = struct.pack('<I', len(data)) + data
-    return out + _pad(offset + len(out), 4)
-
-
-def _cdr_strings(names, offset):
-    out = struct.pack('<I', len(names))
-    for name in names:
-        out += _cdr_string(name, offset + len(out))
-    return out
-
-
-class FrameEncoder:
-    """
-    Serialize the per-frame output messages of one model to CDR bytes.
-
-    Parameters
-    ----------
-    model : Model
-        Gives the point count (clouds), ``coordinate_names`` (JointTrajectory)
-        and the angles (JointState).
-
-    """
-
-    def __init__(self, model):
-        n_points = model.n_points
-        self._coord_names = tuple(model.coordinate_names)
-        self._angle_names = tuple(model.angle_names)
-        self._angle_index = np.asarray(model.angle_index, dtype=int)
-        fields = b''
-        for i, name in enumerate('xyz'):
-            fields += _cdr_string(name, 0) + struct.pack('<IBxxxI', 8 * i, _FLOAT64, 1)
-        # height, width, fields, is_bigendian, point_step, row_step: all 4-aligned
-        self._cloud_middle = (struct.pack('<III', 1, n_points, 3) + fields
-                              + struct.pack('<?xxxII', False, 24, 24 * n_points))
-        self._cloud_bytes = 24 * n_points
-        fields += _cdr_string('status', 0) + struct.pack('<IBxxxI', 24, 2, 1)   # UINT8
-        self._status_middle = (struct.pack('<III', 1, n_points, 4) + fields
-                               + struct.pack('<?xxxII', False, 32, 32 * n_points))
-        self._headers = {}  # frame_id -> (frame_id CDR, length)
-        self._tails = {}    # (kind, body offset after the header) -> constant parts
-
-    def header(self, stamp_ns, frame_id):
-        """CDR of a ``std_msgs/Header`` (body offset 0), from integer ns and a frame id."""
-        sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
-        fid = self._headers.get(frame_id)
-        if fid is None:
-            data = frame_id.encode() + b'\x00'
-            fid = self._headers[frame_id] = struct.pack('<I', len(data)) + data
-        return struct.pack('<iI', sec, nanosec) + fid
-
-    def cloud(self, head, points):
-        """CDR of a PointCloud2 of float64 x, y, z from ``header()`` and (n_points, 3)."""
-        data = np.ascontiguousarray(points, dtype='<f8').tobytes()
-        if len(data) != self._cloud_bytes:
-            raise ValueError(f'points must have {self._cloud_bytes // 24} rows')
-        dense = b'\x01' if np.isfinite(points).all() else b'\x00'
-        return b''.join((_ENCAPSULATION, head, _pad(len(head), 4), self._cloud_middle,
-                         struct.pack('<I', len(data)), data, dense))
-
-    def status_cloud(self, head, points, status):
-        """The cloud of ``cloud`` plus a UINT8 field ``status`` (point_step 32), as
-        ``kc_ros.conversions.cloud_from_points(..., status=...)`` builds it."""
-        points = np.asarray(points, dtype='<f8')
-        if points.shape[0] * 24 != self._cloud_bytes:
-            raise ValueError(f'points must have {self._cloud_bytes // 24} rows')
-        padded = np.zeros((points.shape[0], 4), '<f8')
-        padded[:, :3] = points
-        raw = padded.view(np.uint8).reshape(points.shape[0], 32)
-        raw[:, 24] = np.asarray(status).astype(np.uint8)
-        data = raw.tobytes()
-        dense = b'\x01' if np.isfinite(points).all() else b'\x00'
-        return b''.join((_ENCAPSULATION, head, _pad(len(head), 4), self._status_middle,
-                         struct.pack('<I', len(data)), data, dense))
-
-    def _f64_sequence(self, values, offset):
-        """CDR of a float64 sequence at a 4-aligned offset: count, padding, values."""
-        count = struct.pack('<I', len(values))
-        if not len(values):
-            return count
-        return count + _pad(offset + 4, 8) + np.asarray(values, dtype='<f8').tobytes()
-
-    def trajectory(self, head, q, qd, qdd):
-        """CDR of the JointTrajectory of all coordinates (one point, time_from_start 0)."""
-        offset = len(head)
-        key = ('trajectory', offset)
-        pre = self._tails.get(key)
-        if pre is None:
-            pre = _pad(offset, 4)
-            pre += _cdr_strings(self._coord_names, offset + len(pre))
-            pre = self._tails[key] = pre + struct.pack('<I', 1)
-        parts = [_ENCAPSULATION, head, pre]
-        offset += len(pre)
-        for values in (q, qd, qdd):
-            part = self._f64_sequence(values, offset)
-            parts.append(part)
-            offset += len(part)
-        parts.append(struct.pack('<IiI', 0, 0, 0))   # effort [], time_from_start 0
-        return b''.join(parts)
-
-    def joint_state(self, head, q, qd):
-        """CDR of the JointState of the angle coordinates (name, position, velocity)."""
-        offset = len(head)
-        key = ('joint_state', offset)
-        pre = self._tails.get(key)
-        if pre is None:
-            pre = _pad(offset, 4)
-            pre = self._tails[key] = pre + _cdr_strings(self._angle_names, offset + len(pre))
-        parts = [_ENCAPSULATION, head, pre]
-        offset += len(pre)
-        for values in (q[self._angle_index], qd[self._angle_index]):
-            part = self._f64_sequence(values, offset)
-            parts.append(part)
-            offset += len(part)
-        parts.append(struct.pack('<I', 0))   # effort []
-        return b''.join(parts)
-
-
-class _Field(NamedTuple):
-    name: str
-    offset: int
-    datatype: int
-    count: int
-
-
-class _Cloud(NamedTuple):
-    """The PointCloud2 fields `markers_from_cloud` reads, plus the header."""
-
-    sec: int
-    nanosec: int
-    frame_id: str
-    height: int
-    width: int
-    fields: tuple
-    is_bigendian: bool
-    point_step: int
-    row_step: int
-    data: memoryview
-
-
-_LAYOUTS = {}   # CDR bytes of height .. row_step -> (height, width, fields, big, steps)
-
-
-def cloud_from_cdr(data):
-    """
-    Read a serialized ``sensor_msgs/PointCloud2`` (little-endian CDR) without rclpy.
-
-    A fast path for `process`: about 3x faster than ``deserialize_message`` for
-    small clouds, as the layout part (fields, steps) repeats from frame to
-    frame and is parsed once. Returns None for anything it does not read
-    (another encapsulation, a string that is not UTF-8, bytes that run
-    short), so the caller falls back to ``deserialize_message``.
-
-    Returns
-    -------
-    _Cloud or None
-        With the attributes of a PointCloud2 that `markers_from_cloud` uses;
-        ``data`` is a memoryview into ``data``.
-
-    """
-    try:
-        body = memoryview(data)[4:]
-        if bytes(data[:2]) != b'\x00\x01':
-            return None
-        sec, nanosec, n = struct.unpack_from('<iII', body, 0)
-        if n < 1 or body[11 + n] != 0:
-            return None
-        frame_id = bytes(body[12:11 + n]).decode()
-        at = 12 + n
-        at += -at % 4
-        # height .. row_step: the fields' names make its length vary; find its end
-        end = at + 12
-        (n_fields,) = struct.unpack_from('<I', body, at + 8)
-        for _ in range(n_fields):
-            (n,) = struct.unpack_from('<I', body, end)
-            end += 4 + n
-            end += -end % 4
-            end += 12          # offset, datatype (+3 padding), count
-        end += 12              # is_bigendian (+3 padding), point_step, row_step
-        key = bytes(body[at:end])
-        layout = _LAYOUTS.get(key)
-        if layout is None:
-            layout = _parse_layout(key)
-            if len(_LAYOUTS) < 64:
-                _LAYOUTS[key] = layout
-        (size,) = struct.unpack_from('<I', body, end)
-        if end + 4 + size + 1 > len(body):
-            return None
-        return _Cloud(sec, nanosec, frame_id, *layout, body[end + 4:end + 4 + size])
-    except (struct.error, IndexError, UnicodeDecodeError, ValueError):
-        return None
-
-
-def _parse_layout(raw):
-    height, width, n_fields = struct.unpack_from('<III', raw, 0)
-    at, fields = 12, []
-    for _ in range(n_fields):
-        (n,) = struct.unpack_from('<I', raw, at)
-        if n < 1 or raw[at + 3 + n] != 0:
-            raise ValueError('bad field name')
-        name = raw[at + 4:at + 3 + n].decode()
-        at += 4 + n
-        at += -at % 4
-        offset, datatype, count = struct.unpack_from('<IBxxxI', raw, at)
-        fields.append(_Field(name, offset, datatype, count))
-        at += 12
-    big, point_step, row_step = struct.unpack_from('<?xxxII', raw, at)
-    return height, width, tuple(fields), big, point_step, row_step
 
 
 # -- process ------------------------------------------------------------------------------
@@ -861,229 +635,6 @@ def import_mocap(src, out_path, model=None, frame_id='world', force=False, topic
     return trial
 
 
-# -- plot ---------------------------------------------------------------------------------
-def _unwrap(a):
-    """np.unwrap along axis 0 over the finite samples of each column (NaN kept)."""
-    out = np.array(a, dtype=float)
-    for j in range(out.shape[1]):
-        ok = np.isfinite(out[:, j])
-        out[ok, j] = np.unwrap(out[ok, j])
-    return out
-
-
-def raw_coordinates(model, markers):
-    """
-    Generalized coordinates from raw markers: marker coordinates and unwrapped raw angles.
-
-    Unmeasured points (joint centres) are placed per segment from the raw markers by the
-    calibrated body shapes (each body fitted on its own, a point shared by two bodies
-    averaged: the usual inconsistent "six degrees of freedom" estimate); what cannot be
-    placed, and angles that need it, are NaN. For a model without unmeasured points and
-    complete data this is ``kc_ros.study.raw_coordinates``.
-
-    Parameters
-    ----------
-    model : Model
-    markers : ndarray, shape (n_frames, n_markers, 3)
-
-    Returns
-    -------
-    ndarray, shape (n_frames, n_coords)
-
-    """
-    dim, n = model.dimension, markers.shape[0]
-    Q = np.full((n, model.n_coords), np.nan)
-    Q[:, :model.n_markers * dim] = markers[:, :, :dim].reshape(n, -1)
-    if model.unmeasured_names and model.shapes:
-        P = np.full((model.n_points, 3), np.nan)
-        for k in range(n):
-            P[:] = np.nan
-            P[:model.n_markers, :dim] = markers[k, :, :dim]
-            fill_from_shapes(model, P, average=True)
-            Q[k, :model.n_points * dim] = P[:, :dim].ravel()
-    cons = model.constraints
-    first = model.n_points * dim
-    if model.n_angles:
-        for k in range(n):
-            Q[k, first:] = cons.angle_values(Q[k])
-        Q[:, first:] = _unwrap(Q[:, first:])
-    return Q
-
-
-def segment_errors(model, points):
-    """
-    Distance error ``|p_i - p_j| - L`` of every distance of the model, per frame.
-
-    Parameters
-    ----------
-    model : Model
-    points : ndarray, shape (n_frames, n_points, 3)
-        Markers then unmeasured points (NaN where unknown).
-
-    Returns
-    -------
-    ndarray, shape (n_frames, n_dist)
-
-    """
-    dim = model.dimension
-    n = points.shape[0]
-    table = np.concatenate([points[:, :, :dim],
-                            np.broadcast_to(model.fixed[:, :dim], (n,) + model.fixed[:, :dim]
-                                            .shape)], axis=1)
-    a, b = model.pairs[:, 0], model.pairs[:, 1]
-    return np.linalg.norm(table[:, a] - table[:, b], axis=2) - model.lengths
-
-
-def _read_plot_data(reader, model, input_topic):
-    raw_t, raw = [], []
-    for _, msg, _, _ in reader.messages(input_topic):
-        try:
-            raw.append(markers_from_cloud(msg, model.n_markers))
-        except FrameError:
-            continue
-        raw_t.append(stamp_to_ns(msg.header.stamp))
-    est, names = _trajectories(reader, '/consistent/coordinates')
-    points = {}
-    for _, msg, _, _ in reader.messages('/consistent/markers'):
-        try:
-            points[stamp_to_ns(msg.header.stamp)] = markers_from_cloud(msg, model.n_points)
-        except FrameError:
-            continue
-    return np.array(raw_t), np.array(raw).reshape(len(raw), model.n_markers, 3), est, names, \
-        points
-
-
-def plot(path, coordinates, out_png, model=None, params=None, input_topic=INPUT_TOPIC):
-    """
-    Plot raw against consistent (and true) kinematics of chosen coordinates, and segment errors.
-
-    One row per coordinate with its position, velocity and acceleration: raw
-    (marker coordinates and angles from the raw markers; derivatives by
-    central differences), consistent (``/consistent/coordinates``) and, if the
-    bag has it, the truth. A last row: for each distance of the model
-    (``model.pairs``) the error ``|p_i - p_j| - L`` of the raw markers and of
-    ``/consistent/markers`` over time.
-
-    Parameters
-    ----------
-    path : str or Path
-        A processed bag.
-    coordinates : sequence of str
-        Names from ``model.coordinate_names``.
-    out_png : str or Path
-    model : Model, str or Path, optional
-        The model the bag was processed with; else the ``model`` of ``params``.
-    params : Params, str or Path, optional
-
-    Returns
-    -------
-    Path
-        The figure written.
-
-    """
-    import matplotlib
-    matplotlib.use('Agg')
-    from matplotlib import pyplot as plt
-
-    model = _model(model, params)
-    input_topic = _absolute(input_topic)
-    reader = BagReader(path)
-    topics = reader.topics()
-    for topic in (input_topic, '/consistent/coordinates', '/consistent/markers'):
-        if topic not in topics:
-            raise BagError(f'{path}: no topic {topic}'
-                           + (' (run kc_bag process first)' if topic != input_topic else ''))
-    all_names = tuple(model.coordinate_names)
-    unknown = [c for c in coordinates if c not in all_names]
-    if not coordinates or unknown:
-        raise ParamError(f'coordinates: {unknown or "none given"}; the model {model.source} has '
-                         f'{list(all_names)}')
-    raw_ns, raw, est, names, points = _read_plot_data(reader, model, input_topic)
-    if tuple(names) != all_names:
-        raise BagError(f'{path}: /consistent/coordinates has {list(names)}, the model '
-                       f'{model.source} has {list(all_names)}; give the model used')
-    if len(raw_ns) < 4:
-        raise BagError(f'{path}: {input_topic} has {len(raw_ns)} usable frames; need 4')
-    raw_t = raw_ns / NS_PER_S
-    Q = raw_coordinates(model, raw)
-    QD, QDD = central_differences(raw_t, Q)
-    est_ns = np.array(sorted(est))
-    est_t = est_ns / NS_PER_S
-    E = [np.array([est[ns][i] for ns in est_ns]) for i in range(3)]
-    truth = None
-    if '/truth/coordinates' in topics:
-        tr, tr_names = _trajectories(reader, '/truth/coordinates')
-        if set(tr_names) == set(all_names):
-            order = [tr_names.index(n) for n in all_names]
-            tr_ns = np.array(sorted(tr))
-            truth = (tr_ns / NS_PER_S, [np.array([tr[ns][i][order] for ns in tr_ns])
-                                        for i in range(3)])
-
-    rows = len(coordinates) + 1
-    fig, axes = plt.subplots(rows, 3, figsize=(15, 2.6 * rows), squeeze=False)
-    units = ('', '/s', '/s$^2$')
-    for r, name in enumerate(coordinates):
-        j = all_names.index(name)
-        unit = 'rad' if j >= model.n_points * model.dimension else 'm'
-        for c, (label, raw_v) in enumerate(zip(('position', 'velocity', 'acceleration'),
-                                               (Q, QD, QDD))):
-            ax = axes[r, c]
-            ax.plot(raw_t, raw_v[:, j], color='0.6', lw=0.8, label='raw')
-            if truth is not None:
-                ax.plot(truth[0], truth[1][c][:, j], color='k', lw=1.0, ls='--', label='truth')
-            ax.plot(est_t, E[c][:, j], color='C0', lw=1.2, label='consistent')
-            ax.set_title(f'{name} {label}', fontsize=9)
-            ax.set_ylabel(f'{unit}{units[c]}')
-            ax.grid(alpha=0.3)
-            if r == 0 and c == 0:
-                ax.legend(fontsize=8)
-    gs = axes[-1, 0].get_gridspec()
-    for ax in axes[-1]:
-        ax.remove()
-    ax = fig.add_subplot(gs[-1, :])
-    raw_points = np.full((len(raw), model.n_points, 3), np.nan)
-    raw_points[:, :model.n_markers] = raw
-    raw_err = segment_errors(model, raw_points)
-    p_ns = np.array(sorted(points))
-    con = np.array([points[ns] for ns in p_ns]).reshape(len(p_ns), model.n_points, 3)
-    con_err = segment_errors(model, con)
-    all_pts = model.point_names + model.fixed_names
-    labels = [f'{all_pts[a]}-{all_pts[b]}' for a, b in model.pairs]
-
-    def peak(e):
-        return np.nanmax(np.abs(e)) if np.isfinite(e).any() else float('nan')
-
-    if len(labels) <= 8:
-        for k, label in enumerate(labels):
-            ax.plot(raw_t, raw_err[:, k], color=f'C{k}', lw=0.8, alpha=0.6,
-                    label=f'{label} raw (max {peak(raw_err[:, k]):.3g} m)')
-            ax.plot(p_ns / NS_PER_S, con_err[:, k], color=f'C{k}', lw=1.4, ls='--',
-                    label=f'{label} consistent (max {peak(con_err[:, k]):.2g} m)')
-    else:
-        for err, ls, what in ((raw_err, '-', 'raw'), (con_err, '--', 'consistent')):
-            t = raw_t if what == 'raw' else p_ns / NS_PER_S
-            with np.errstate(all='ignore'):
-                worst = np.nanmax(np.abs(err), axis=1) if err.size else err
-            ax.plot(t, worst, ls=ls, label=f'{what}: max over {len(labels)} distances '
-                                           f'(max {peak(err):.3g} m)')
-    ax.set_title('constraint violation |p_i - p_j| - L per segment, raw vs consistent',
-                 fontsize=9)
-    ax.set_xlabel('time (s)')
-    ax.set_ylabel('m')
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.suptitle(f'{Path(path).name}: raw vs consistent ({model.name})', fontsize=11)
-    fig.tight_layout()
-    out_png = Path(out_png)
-    try:
-        fig.savefig(out_png, dpi=90)
-    except OSError as exc:
-        raise BagError(f'{out_png}: cannot write: {exc.strerror or exc}') from exc
-    finally:
-        plt.close(fig)
-    return out_png
-
-
 def json_text(obj):
     """JSON with NaN and infinities as null."""
     def clean(x):
@@ -1097,5 +648,5 @@ def json_text(obj):
     return json.dumps(clean(obj), indent=2)
 
 
-__all__ = ['FrameEncoder', 'fourbar', 'format_info', 'import_mocap', 'info', 'plot', 'process',
-           'ProcessSummary', 'raw_coordinates', 'score', 'ScoreResult', 'segment_errors']
+__all__ = ['cloud_from_cdr', 'FrameEncoder', 'fourbar', 'format_info', 'import_mocap', 'info',
+           'process', 'ProcessSummary', 'score', 'ScoreResult']

@@ -30,7 +30,7 @@ from kc_ros.conversions import (cloud_from_points, joint_state_from_estimate, ma
 from kc_ros.errors import FrameError
 from kc_ros.model import calibrate, save_model
 from kc_ros.mocap_files import read_mocap
-from kc_ros import offline
+from kc_ros import offline, plotting
 from kc_ros.params import config_path
 from kc_ros.smoother import WARMUP
 from kc_ros import study as study_module
@@ -646,7 +646,7 @@ def test_real_gait_import_process_plot(tmp_path, capsys):
     assert '151 frames in (/markers), 151 out, 0 dropped' in text
     model = load_model(model_file)
     points = np.array([cloud_array(m) for m, _, _ in decoded(out)['/consistent/markers']])
-    assert np.abs(offline.segment_errors(model, points)).max() < 1e-5   # 0.01 mm
+    assert np.abs(plotting.segment_errors(model, points)).max() < 1e-5   # 0.01 mm
     png = tmp_path / 'walk.png'
     code, _, err = run(capsys, 'plot', out, '--model', model_file,
                        '--coordinates', 'R.Shank.Upper.y', 'R.Thigh.Front.x', '-o', png)
@@ -680,11 +680,11 @@ def test_raw_coordinates_and_segment_errors():
     model = fourbar_model()
     truth, markers = make_fourbar_trial('sinusoidal', seed=2)
     xyz = np.concatenate([markers, np.zeros((len(markers), 2, 1))], axis=2)
-    np.testing.assert_allclose(offline.raw_coordinates(model, xyz),
+    np.testing.assert_allclose(plotting.raw_coordinates(model, xyz),
                                study_raw_coordinates(model, markers), rtol=0, atol=1e-12)
     true_points = np.concatenate([truth.markers, np.zeros((truth.n_frames, 2, 1))], axis=2)
-    assert np.abs(offline.segment_errors(model, true_points)).max() < 1e-12
+    assert np.abs(plotting.segment_errors(model, true_points)).max() < 1e-12
     shifted = true_points.copy()
     shifted[:, 0, 0] += 0.5    # P1 moved along x: A-P1 and P1-P2 change, B-P2 does not
-    err = offline.segment_errors(model, shifted)
+    err = plotting.segment_errors(model, shifted)
     assert np.abs(err[:, 0]).max() > 0.1 and np.abs(err[:, 2]).max() < 1e-12

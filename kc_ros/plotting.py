@@ -1,0 +1,237 @@
+"""
+`kc_bag plot`: raw vs consistent (and truth) kinematics and per-segment constraint errors.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from kc_ros.bagio import BagReader
+from kc_ros.benchmark import central_differences
+from kc_ros.conversions import markers_from_cloud, NS_PER_S, stamp_to_ns
+from kc_ros.errors import BagError, FrameError, ParamError
+from kc_ros.model import fill_from_shapes
+from kc_ros.offline import _absolute, _model, _trajectories, INPUT_TOPIC
+
+
+# -- plot ---------------------------------------------------------------------------------
+def _unwrap(a):
+    """np.unwrap along axis 0 over the finite samples of each column (NaN kept)."""
+    out = np.array(a, dtype=float)
+    for j in range(out.shape[1]):
+        ok = np.isfinite(out[:, j])
+        out[ok, j] = np.unwrap(out[ok, j])
+    return out
+
+
+def raw_coordinates(model, markers):
+    """
+    Generalized coordinates from raw markers: marker coordinates and unwrapped raw angles.
+
+    Unmeasured points (joint centres) are placed per segment from the raw markers by the
+    calibrated body shapes (each body fitted on its own, a point shared by two bodies
+    averaged: the usual inconsistent "six degrees of freedom" estimate); what cannot be
+    placed, and angles that need it, are NaN. For a model without unmeasured points and
+    complete data this is ``kc_ros.study.raw_coordinates``.
+
+    Parameters
+    ----------
+    model : Model
+    markers : ndarray, shape (n_frames, n_markers, 3)
+
+    Returns
+    -------
+    ndarray, shape (n_frames, n_coords)
+
+    """
+    dim, n = model.dimension, markers.shape[0]
+    Q = np.full((n, model.n_coords), np.nan)
+    Q[:, :model.n_markers * dim] = markers[:, :, :dim].reshape(n, -1)
+    if model.unmeasured_names and model.shapes:
+        P = np.full((model.n_points, 3), np.nan)
+        for k in range(n):
+            P[:] = np.nan
+            P[:model.n_markers, :dim] = markers[k, :, :dim]
+            fill_from_shapes(model, P, average=True)
+            Q[k, :model.n_points * dim] = P[:, :dim].ravel()
+    cons = model.constraints
+    first = model.n_points * dim
+    if model.n_angles:
+        for k in range(n):
+            Q[k, first:] = cons.angle_values(Q[k])
+        Q[:, first:] = _unwrap(Q[:, first:])
+    return Q
+
+
+def segment_errors(model, points):
+    """
+    Distance error ``|p_i - p_j| - L`` of every distance of the model, per frame.
+
+    Parameters
+    ----------
+    model : Model
+    points : ndarray, shape (n_frames, n_points, 3)
+        Markers then unmeasured points (NaN where unknown).
+
+    Returns
+    -------
+    ndarray, shape (n_frames, n_dist)
+
+    """
+    dim = model.dimension
+    n = points.shape[0]
+    table = np.concatenate([points[:, :, :dim],
+                            np.broadcast_to(model.fixed[:, :dim], (n,) + model.fixed[:, :dim]
+                                            .shape)], axis=1)
+    a, b = model.pairs[:, 0], model.pairs[:, 1]
+    return np.linalg.norm(table[:, a] - table[:, b], axis=2) - model.lengths
+
+
+def _read_plot_data(reader, model, input_topic):
+    raw_t, raw = [], []
+    for _, msg, _, _ in reader.messages(input_topic):
+        try:
+            raw.append(markers_from_cloud(msg, model.n_markers))
+        except FrameError:
+            continue
+        raw_t.append(stamp_to_ns(msg.header.stamp))
+    est, names = _trajectories(reader, '/consistent/coordinates')
+    points = {}
+    for _, msg, _, _ in reader.messages('/consistent/markers'):
+        try:
+            points[stamp_to_ns(msg.header.stamp)] = markers_from_cloud(msg, model.n_points)
+        except FrameError:
+            continue
+    return np.array(raw_t), np.array(raw).reshape(len(raw), model.n_markers, 3), est, names, \
+        points
+
+
+def plot(path, coordinates, out_png, model=None, params=None, input_topic=INPUT_TOPIC):
+    """
+    Plot raw against consistent (and true) kinematics of chosen coordinates, and segment errors.
+
+    One row per coordinate with its position, velocity and acceleration: raw
+    (marker coordinates and angles from the raw markers; derivatives by
+    central differences), consistent (``/consistent/coordinates``) and, if the
+    bag has it, the truth. A last row: for each distance of the model
+    (``model.pairs``) the error ``|p_i - p_j| - L`` of the raw markers and of
+    ``/consistent/markers`` over time.
+
+    Parameters
+    ----------
+    path : str or Path
+        A processed bag.
+    coordinates : sequence of str
+        Names from ``model.coordinate_names``.
+    out_png : str or Path
+    model : Model, str or Path, optional
+        The model the bag was processed with; else the ``model`` of ``params``.
+    params : Params, str or Path, optional
+
+    Returns
+    -------
+    Path
+        The figure written.
+
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    from matplotlib import pyplot as plt
+
+    model = _model(model, params)
+    input_topic = _absolute(input_topic)
+    reader = BagReader(path)
+    topics = reader.topics()
+    for topic in (input_topic, '/consistent/coordinates', '/consistent/markers'):
+        if topic not in topics:
+            raise BagError(f'{path}: no topic {topic}'
+                           + (' (run kc_bag process first)' if topic != input_topic else ''))
+    all_names = tuple(model.coordinate_names)
+    unknown = [c for c in coordinates if c not in all_names]
+    if not coordinates or unknown:
+        raise ParamError(f'coordinates: {unknown or "none given"}; the model {model.source} has '
+                         f'{list(all_names)}')
+    raw_ns, raw, est, names, points = _read_plot_data(reader, model, input_topic)
+    if tuple(names) != all_names:
+        raise BagError(f'{path}: /consistent/coordinates has {list(names)}, the model '
+                       f'{model.source} has {list(all_names)}; give the model used')
+    if len(raw_ns) < 4:
+        raise BagError(f'{path}: {input_topic} has {len(raw_ns)} usable frames; need 4')
+    raw_t = raw_ns / NS_PER_S
+    Q = raw_coordinates(model, raw)
+    QD, QDD = central_differences(raw_t, Q)
+    est_ns = np.array(sorted(est))
+    est_t = est_ns / NS_PER_S
+    E = [np.array([est[ns][i] for ns in est_ns]) for i in range(3)]
+    truth = None
+    if '/truth/coordinates' in topics:
+        tr, tr_names = _trajectories(reader, '/truth/coordinates')
+        if set(tr_names) == set(all_names):
+            order = [tr_names.index(n) for n in all_names]
+            tr_ns = np.array(sorted(tr))
+            truth = (tr_ns / NS_PER_S, [np.array([tr[ns][i][order] for ns in tr_ns])
+                                        for i in range(3)])
+
+    rows = len(coordinates) + 1
+    fig, axes = plt.subplots(rows, 3, figsize=(15, 2.6 * rows), squeeze=False)
+    units = ('', '/s', '/s$^2$')
+    for r, name in enumerate(coordinates):
+        j = all_names.index(name)
+        unit = 'rad' if j >= model.n_points * model.dimension else 'm'
+        for c, (label, raw_v) in enumerate(zip(('position', 'velocity', 'acceleration'),
+                                               (Q, QD, QDD))):
+            ax = axes[r, c]
+            ax.plot(raw_t, raw_v[:, j], color='0.6', lw=0.8, label='raw')
+            if truth is not None:
+                ax.plot(truth[0], truth[1][c][:, j], color='k', lw=1.0, ls='--', label='truth')
+            ax.plot(est_t, E[c][:, j], color='C0', lw=1.2, label='consistent')
+            ax.set_title(f'{name} {label}', fontsize=9)
+            ax.set_ylabel(f'{unit}{units[c]}')
+            ax.grid(alpha=0.3)
+            if r == 0 and c == 0:
+                ax.legend(fontsize=8)
+    gs = axes[-1, 0].get_gridspec()
+    for ax in axes[-1]:
+        ax.remove()
+    ax = fig.add_subplot(gs[-1, :])
+    raw_points = np.full((len(raw), model.n_points, 3), np.nan)
+    raw_points[:, :model.n_markers] = raw
+    raw_err = segment_errors(model, raw_points)
+    p_ns = np.array(sorted(points))
+    con = np.array([points[ns] for ns in p_ns]).reshape(len(p_ns), model.n_points, 3)
+    con_err = segment_errors(model, con)
+    all_pts = model.point_names + model.fixed_names
+    labels = [f'{all_pts[a]}-{all_pts[b]}' for a, b in model.pairs]
+
+    def peak(e):
+        return np.nanmax(np.abs(e)) if np.isfinite(e).any() else float('nan')
+
+    if len(labels) <= 8:
+        for k, label in enumerate(labels):
+            ax.plot(raw_t, raw_err[:, k], color=f'C{k}', lw=0.8, alpha=0.6,
+                    label=f'{label} raw (max {peak(raw_err[:, k]):.3g} m)')
+            ax.plot(p_ns / NS_PER_S, con_err[:, k], color=f'C{k}', lw=1.4, ls='--',
+                    label=f'{label} consistent (max {peak(con_err[:, k]):.2g} m)')
+    else:
+        for err, ls, what in ((raw_err, '-', 'raw'), (con_err, '--', 'consistent')):
+            t = raw_t if what == 'raw' else p_ns / NS_PER_S
+            with np.errstate(all='ignore'):
+                worst = np.nanmax(np.abs(err), axis=1) if err.size else err
+            ax.plot(t, worst, ls=ls, label=f'{what}: max over {len(labels)} distances '
+                                           f'(max {peak(err):.3g} m)')
+    ax.set_title('constraint violation |p_i - p_j| - L per segment, raw vs consistent',
+                 fontsize=9)
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel('m')
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.suptitle(f'{Path(path).name}: raw vs consistent ({model.name})', fontsize=11)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    try:
+        fig.savefig(out_png, dpi=90)
+    except OSError as exc:
+        raise BagError(f'{out_png}: cannot write: {exc.strerror or exc}') from exc
+    finally:
+        plt.close(fig)
+    return out_png
