@@ -18,7 +18,7 @@ import yaml
 
 from kc_ros.constraints import Constraints
 from kc_ros.errors import ModelError
-from kc_ros.placement import parse_rule, place
+from kc_ros.placement import kabsch, parse_rule, place
 
 _TOP_KEYS = ('name', 'dimension', 'markers', 'fixed', 'points', 'links', 'bodies', 'angles',
              'drivers', 'weights', 'calibration', 'calibration_markers')
@@ -577,10 +577,8 @@ def _body_shape(X, min_fraction):
     aligned = np.empty_like(F)
     for _ in range(2):                 # align on the first frame, then on the median shape
         for k in range(len(F)):
-            c = F[k] - F[k].mean(axis=0)
-            u, _, vt = np.linalg.svd(ref.T @ c)
-            d = np.sign(np.linalg.det(u @ vt)) or 1.0
-            aligned[k] = c @ (u @ np.diag([1.0, 1.0, d]) @ vt).T
+            R, t = kabsch(F[k], ref)
+            aligned[k] = F[k] @ R.T + t
         ref = np.median(aligned, axis=0)
     return ref
 
@@ -618,11 +616,56 @@ def fill_from_shapes(model, P, average=False):
 
 def _rigid_map(ref, cur, points):
     """Map `points` (k, 3) by the rigid motion that best takes `ref` to `cur` (Kabsch)."""
-    ca, cb = ref.mean(axis=0), cur.mean(axis=0)
-    u, _, vt = np.linalg.svd((cur - cb).T @ (ref - ca))
-    d = np.sign(np.linalg.det(u @ vt)) or 1.0
-    R = u @ np.diag([1.0, 1.0, d]) @ vt
-    return cb + (points - ca) @ R.T
+    R, t = kabsch(ref, cur)
+    return points @ R.T + t
+
+
+def _unwrap(a):
+    """np.unwrap along axis 0 over the finite samples of each column (NaN kept)."""
+    out = np.array(a, dtype=float)
+    for j in range(out.shape[1]):
+        ok = np.isfinite(out[:, j])
+        out[ok, j] = np.unwrap(out[ok, j])
+    return out
+
+
+def raw_coordinates(model, markers):
+    """
+    Generalized coordinates from raw markers: marker coordinates and unwrapped raw angles.
+
+    Unmeasured points (joint centres) are placed per segment from the raw markers by the
+    calibrated body shapes (each body fitted on its own, a point shared by two bodies
+    averaged: the usual inconsistent "six degrees of freedom" estimate); what cannot be
+    placed, and angles that need it, are NaN. This is what the raw data say, for the
+    benchmark's raw derivatives and for plots.
+
+    Parameters
+    ----------
+    model : Model
+    markers : ndarray, shape (n_frames, n_markers, 3)
+
+    Returns
+    -------
+    ndarray, shape (n_frames, n_coords)
+
+    """
+    dim, n = model.dimension, markers.shape[0]
+    Q = np.full((n, model.n_coords), np.nan)
+    Q[:, :model.n_markers * dim] = markers[:, :, :dim].reshape(n, -1)
+    if model.unmeasured_names and model.shapes:
+        P = np.full((model.n_points, 3), np.nan)
+        for k in range(n):
+            P[:] = np.nan
+            P[:model.n_markers, :dim] = markers[k, :, :dim]
+            fill_from_shapes(model, P, average=True)
+            Q[k, :model.n_points * dim] = P[:, :dim].ravel()
+    cons = model.constraints
+    first = model.n_points * dim
+    if model.n_angles:
+        for k in range(n):
+            Q[k, first:] = cons.angle_values(Q[k])
+        Q[:, first:] = _unwrap(Q[:, first:])
+    return Q
 
 
 def point_table(model, markers, extra=None):

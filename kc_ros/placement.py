@@ -140,6 +140,28 @@ def place(rule, P, index, bodies, source):
                              [index[n] for n in bodies[rule[2]] if n in index], source, rule)
 
 
+def kabsch(a, b):
+    """
+    The rigid motion that best takes points a to points b (least squares, no reflection).
+
+    Parameters
+    ----------
+    a, b : ndarray, shape (k, 3), k >= 3
+
+    Returns
+    -------
+    R : ndarray, shape (3, 3)
+    t : ndarray, shape (3,)
+        With b ~ a @ R.T + t.
+
+    """
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, _, vt = np.linalg.svd((b - cb).T @ (a - ca))
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    R = u @ np.diag([1.0, 1.0, d]) @ vt
+    return R, cb - R @ ca
+
+
 def _body_frames(X):
     """
     Rigid motion of a marker cluster from its first complete frame (Kabsch).
@@ -158,12 +180,7 @@ def _body_frames(X):
     ok = seen.sum(axis=1) >= 3
     for k in np.flatnonzero(ok):
         s = seen[k]
-        a, b = ref[s], X[k, s]
-        ca, cb = a.mean(axis=0), b.mean(axis=0)
-        u, _, vt = np.linalg.svd((b - cb).T @ (a - ca))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-        R[k] = u @ D @ vt
-        t[k] = cb - R[k] @ ca
+        R[k], t[k] = kabsch(ref[s], X[k, s])
     return R, t, ok
 
 

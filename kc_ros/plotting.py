@@ -10,59 +10,11 @@ from kc_ros.bagio import BagReader
 from kc_ros.benchmark import central_differences
 from kc_ros.conversions import markers_from_cloud, NS_PER_S, stamp_to_ns
 from kc_ros.errors import BagError, FrameError, ParamError
-from kc_ros.model import fill_from_shapes
+from kc_ros.model import raw_coordinates  # noqa: F401 (plots' raw values; part of this API)
 from kc_ros.offline import _absolute, _model, _trajectories, INPUT_TOPIC
 
 
 # -- plot ---------------------------------------------------------------------------------
-def _unwrap(a):
-    """np.unwrap along axis 0 over the finite samples of each column (NaN kept)."""
-    out = np.array(a, dtype=float)
-    for j in range(out.shape[1]):
-        ok = np.isfinite(out[:, j])
-        out[ok, j] = np.unwrap(out[ok, j])
-    return out
-
-
-def raw_coordinates(model, markers):
-    """
-    Generalized coordinates from raw markers: marker coordinates and unwrapped raw angles.
-
-    Unmeasured points (joint centres) are placed per segment from the raw markers by the
-    calibrated body shapes (each body fitted on its own, a point shared by two bodies
-    averaged: the usual inconsistent "six degrees of freedom" estimate); what cannot be
-    placed, and angles that need it, are NaN. For a model without unmeasured points and
-    complete data this is ``kc_ros.study.raw_coordinates``.
-
-    Parameters
-    ----------
-    model : Model
-    markers : ndarray, shape (n_frames, n_markers, 3)
-
-    Returns
-    -------
-    ndarray, shape (n_frames, n_coords)
-
-    """
-    dim, n = model.dimension, markers.shape[0]
-    Q = np.full((n, model.n_coords), np.nan)
-    Q[:, :model.n_markers * dim] = markers[:, :, :dim].reshape(n, -1)
-    if model.unmeasured_names and model.shapes:
-        P = np.full((model.n_points, 3), np.nan)
-        for k in range(n):
-            P[:] = np.nan
-            P[:model.n_markers, :dim] = markers[k, :, :dim]
-            fill_from_shapes(model, P, average=True)
-            Q[k, :model.n_points * dim] = P[:, :dim].ravel()
-    cons = model.constraints
-    first = model.n_points * dim
-    if model.n_angles:
-        for k in range(n):
-            Q[k, first:] = cons.angle_values(Q[k])
-        Q[:, first:] = _unwrap(Q[:, first:])
-    return Q
-
-
 def segment_errors(model, points):
     """
     Distance error ``|p_i - p_j| - L`` of every distance of the model, per frame.

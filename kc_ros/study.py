@@ -18,39 +18,13 @@ import numpy as np
 
 from kc_ros.benchmark import central_differences, COORDINATE_NAMES, make_fourbar_trial
 from kc_ros.metrics import eta
-from kc_ros.model import load_model
+from kc_ros.model import load_model, raw_coordinates
 from kc_ros.params import config_path, load_params
 from kc_ros.pipeline import Pipeline
 from kc_ros.projector import Projector
 from kc_ros.smoother import WARMUP
 
 STUDY_PATTERNS = ('gaussian', 'sinusoidal', 'nonstationary')
-
-
-def raw_coordinates(model, markers):
-    """
-    Raw generalized coordinates of a trial: marker coordinates and unwrapped raw angles.
-
-    Parameters
-    ----------
-    model : Model
-        A model without unmeasured points.
-    markers : ndarray, shape (n_frames, n_markers, dimension or 3)
-
-    Returns
-    -------
-    ndarray, shape (n_frames, n_coords)
-
-    """
-    dim = model.dimension
-    n_frames = markers.shape[0]
-    Q = np.empty((n_frames, model.n_coords))
-    Q[:, :model.n_markers * dim] = markers[:, :, :dim].reshape(n_frames, -1)
-    cons = model.constraints
-    for k in range(n_frames):
-        Q[k, model.n_markers * dim:] = cons.angle_values(Q[k])
-    Q[:, model.n_markers * dim:] = np.unwrap(Q[:, model.n_markers * dim:], axis=0)
-    return Q
 
 
 def project_trial(model, method, Q, QD, QDD, params):

@@ -34,7 +34,7 @@ from kc_ros import offline, plotting
 from kc_ros.params import config_path
 from kc_ros.smoother import WARMUP
 from kc_ros import study as study_module
-from kc_ros.study import raw_coordinates as study_raw_coordinates, study
+from kc_ros.study import study
 
 # lark (under rosidl type support) imports the deprecated sre_parse/sre_constants
 pytestmark = pytest.mark.filterwarnings(
@@ -678,10 +678,17 @@ def test_plot_refuses_unknown_coordinates(tmp_path, capsys, fourbar_bags):
 
 def test_raw_coordinates_and_segment_errors():
     model = fourbar_model()
-    truth, markers = make_fourbar_trial('sinusoidal', seed=2)
+    truth, markers = make_fourbar_trial('none')
     xyz = np.concatenate([markers, np.zeros((len(markers), 2, 1))], axis=2)
-    np.testing.assert_allclose(plotting.raw_coordinates(model, xyz),
-                               study_raw_coordinates(model, markers), rtol=0, atol=1e-12)
+    # clean markers: the raw coordinates are the truth, the angles unwrapped past 2 pi
+    np.testing.assert_allclose(plotting.raw_coordinates(model, xyz), truth.q, rtol=0,
+                               atol=1e-12)
+    holes = xyz.copy()
+    holes[5, 1] = np.nan                      # P2 missing: its coordinates and the rocker
+    raw = plotting.raw_coordinates(model, holes)
+    assert np.isnan(raw[5, [2, 3, 5]]).all() and np.isfinite(raw[5, [0, 1, 4]]).all()
+    np.testing.assert_allclose(np.delete(raw, 5, axis=0), np.delete(truth.q, 5, axis=0),
+                               rtol=0, atol=1e-12)
     true_points = np.concatenate([truth.markers, np.zeros((truth.n_frames, 2, 1))], axis=2)
     assert np.abs(plotting.segment_errors(model, true_points)).max() < 1e-12
     shifted = true_points.copy()
