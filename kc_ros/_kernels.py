@@ -289,6 +289,32 @@ def _chol_solve(L, b, x):
         x[i] = s / L[i, i]
 
 
+@njit(cache=True, inline='always')
+def _jx(J, x):
+    """J @ x as a loop: for the models' small matrices cheaper than a BLAS call."""
+    m, n = J.shape
+    out = np.zeros(m)
+    for r in range(m):
+        s = 0.0
+        for j in range(n):
+            s += J[r, j] * x[j]
+        out[r] = s
+    return out
+
+
+@njit(cache=True, inline='always')
+def _jtx(J, y):
+    """J.T @ y as a loop (see _jx)."""
+    m, n = J.shape
+    out = np.zeros(n)
+    for r in range(m):
+        yr = y[r]
+        if yr != 0.0:
+            for j in range(n):
+                out[j] += J[r, j] * yr
+    return out
+
+
 @njit(cache=True)
 def _refined(L, J, w, x_star, c, alpha, refinements, x):
     """
@@ -304,10 +330,10 @@ def _refined(L, J, w, x_star, c, alpha, refinements, x):
     dx = np.empty(x.size)
     x[:] = x_star
     for _ in range(refinements + 1):
-        g = w * (x - x_star) + J.T @ (sigma + alpha * (J @ x + c))
+        g = w * (x - x_star) + _jtx(J, sigma + alpha * (_jx(J, x) + c))
         _chol_solve(L, g, dx)
         x -= dx
-        sigma += alpha * (J @ x + c)
+        sigma += alpha * (_jx(J, x) + c)
 
 
 @njit(cache=True)
@@ -431,7 +457,7 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
         _normal_matrix(J, w_eff, alpha, M)
         # eq. (10); weight-0 coordinates feel eps only in the matrix (a damping, no bias)
         mu = alpha * phi + lam
-        rhs = target - w_meas * q - J.T @ mu
+        rhs = target - w_meas * q - _jtx(J, mu)
         newton = False
         if it > 0:
             # Add the curvature of the distance constraints, sum lambda_k Hess(Phi_k):
@@ -465,7 +491,7 @@ def kcp(q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol, max_
             step *= 0.5
         dq *= step
         if newton:
-            lam += alpha * (phi + J @ dq)                 # lambda += alpha Phi, linearised (SQP)
+            lam += alpha * (phi + _jx(J, dq))             # lambda += alpha Phi, linearised (SQP)
         q[:] = q + dq
         _set_dependent(q, dim, n_pts, angp, const, dep, ang)
         evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
