@@ -168,7 +168,6 @@ class Pipeline:
         self._q = None
         self._qd = None
         self._qdd = None
-        self._lam = None
         self._angle_ref = None
         self._calibration = []
 
@@ -287,7 +286,6 @@ class Pipeline:
 
         if restart:
             self.smoother.reset()
-            self._lam = None
         try:
             v, a = self.smoother.step(h, q_in)
         except ParamError as exc:      # e.g. a cut-off above this frame interval's Nyquist
@@ -311,11 +309,10 @@ class Pipeline:
         if self.projector.method == 'raw':
             keep_q = np.where(measured, q, q_in)
             self.smoother.set_state(~measured, keep_q, qd, qdd)
-            self._store(t, keep_q, np.where(measured, qd, 0.0), np.where(measured, qdd, 0.0),
-                        proj.multipliers)
+            self._store(t, keep_q, np.where(measured, qd, 0.0), np.where(measured, qdd, 0.0))
         else:
             self.smoother.set_state(~measured, q, qd, qdd)
-            self._store(t, q, qd, qdd, proj.multipliers)
+            self._store(t, q, qd, qdd)
         return self._estimate(t, q, qd, qdd, proj, seen, weights, restart)
 
     def _reweight(self, proj, X, seen, q_in, v, a, w):
@@ -349,10 +346,9 @@ class Pipeline:
             return proj, None
         return proj, factors
 
-    def _store(self, t, q, qd, qdd, lam):
+    def _store(self, t, q, qd, qdd):
         self._t = t
         self._q, self._qd, self._qdd = q.copy(), qd.copy(), qdd.copy()
-        self._lam = lam
 
     def _first_guess(self, q_star, seen):
         """Start values for the first frame: body shapes, then rules, then neighbours."""
@@ -386,7 +382,7 @@ class Pipeline:
         P[~known] = 0.0
         guess[:self._n_pc] = P[:model.n_points, :dim].ravel()
         if model.n_angles:
-            phi = self._cons.angle_values(self._cons.extended(guess))
+            phi = self._angles(guess)
             guess[self._angle_slice] = np.nan_to_num(phi)
         return guess
 

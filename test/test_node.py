@@ -368,9 +368,8 @@ def shared(tmp_path_factory, trial):
 
 
 # -- the stream ---------------------------------------------------------------------------
-@pytest.mark.parametrize('dtype', [np.float64, np.float32])
-def test_stream_matches_offline_pipeline(shared, trial, dtype):
-    frames = clouds(trial, stream_start(len(trial)), dtype)
+def stream_and_diagnose(shared, frames):
+    """Send a fresh stream, check every output; /diagnostics before and after it."""
     shared.reset_stream()
     before = shared.diagnostics_after()
     for cloud in frames:
@@ -378,6 +377,13 @@ def test_stream_matches_offline_pipeline(shared, trial, dtype):
     check_stream(shared, frames, offline(frames))
     after = shared.diagnostics_after(condition=lambda d: d['frames_published']
                                      >= before['frames_published'] + len(frames))
+    return before, after
+
+
+@pytest.mark.parametrize('dtype', [np.float64, np.float32])
+def test_stream_matches_offline_pipeline(shared, trial, dtype):
+    frames = clouds(trial, stream_start(len(trial)), dtype)
+    before, after = stream_and_diagnose(shared, frames)
     assert after['frames_published'] - before['frames_published'] == len(frames)
     assert after['frames_received'] - before['frames_received'] == len(frames)
     assert after['frames_dropped'] == before['frames_dropped']
@@ -397,13 +403,7 @@ def test_stream_matches_offline_pipeline(shared, trial, dtype):
 def test_gap_restarts_smoother(shared, trial):
     start = stream_start(200)
     frames = clouds(trial[:30], start) + clouds(trial[30:60], start + 130 * DT_NS)  # 1 s gap
-    shared.reset_stream()
-    before = shared.diagnostics_after()
-    for cloud in frames:
-        shared.send(cloud)
-    check_stream(shared, frames, offline(frames))
-    after = shared.diagnostics_after(condition=lambda d: d['frames_published']
-                                     >= before['frames_published'] + len(frames))
+    before, after = stream_and_diagnose(shared, frames)
     # the first frame of the stream and the frame after the gap
     assert after['smoother_restarts'] - before['smoother_restarts'] == 2
     assert after['frames_dropped'] == before['frames_dropped']
