@@ -28,7 +28,7 @@ STUDY_PATTERNS = ('gaussian', 'sinusoidal', 'nonstationary')
 
 
 def project_trial(model, method, Q, QD, QDD, params):
-    """Project every frame of given raw coordinates and derivatives (warm-started)."""
+    """Project every frame of given raw coordinates and derivatives, each from its raw values."""
     proj = Projector(model, method, params['projection.penalty'],
                      params['projection.tolerance'], params['projection.max_iterations'])
     out = np.empty((3,) + Q.shape)
