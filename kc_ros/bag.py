@@ -30,6 +30,10 @@ def _parser():
                    help='ROS parameters file (config/kc_node.yaml); defaults if omitted')
     p.add_argument('--model', metavar='FILE', help='model file (overrides the model parameter)')
     p.add_argument('--input-topic', default='/markers', help='PointCloud2 topic (/markers)')
+    p.add_argument('--zero-lag', action='store_true',
+                   help='smooth the whole trial both ways (RTS) before the projection')
+    p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                   help='override one parameter (ROS style, e.g. -p method:=ekf); repeatable')
     p.add_argument('--force', action='store_true', help='overwrite OUT')
     p.add_argument('--progress', action=argparse.BooleanOptionalAction, default=None,
                    help='progress bar on stderr (default: when stderr is a terminal)')
@@ -93,12 +97,22 @@ def _parser():
     return ap
 
 
+def _params_with(path, overrides):
+    """The parameters file with ``NAME:=VALUE`` overrides (values read as YAML)."""
+    from kc_ros.params import load_params, parse_override
+    if not overrides:
+        return path
+    return load_params(path, dict(parse_override(o) for o in overrides))
+
+
 def _run(args):
     from kc_ros import offline
     if args.command == 'process':
-        summary = offline.process(args.input, args.output, params=args.params,
+        summary = offline.process(args.input, args.output,
+                                  params=_params_with(args.params, args.param),
                                   model=args.model, input_topic=args.input_topic,
-                                  force=args.force, progress=args.progress)
+                                  force=args.force, progress=args.progress,
+                                  zero_lag=args.zero_lag)
         print(summary.format())
         if summary.dropped.get('internal_error'):
             print(f'kc_bag process: {summary.dropped["internal_error"]} frames failed with an '

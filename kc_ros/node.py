@@ -32,15 +32,16 @@ from kc_ros.conversions import (cloud_from_points, diagnostics_from_stats,
                                 trajectory_from_estimate)
 from kc_ros.errors import FrameError, KcError, ParamError
 from kc_ros.model import load_model
-from kc_ros.params import Params, SPEC, validate
+from kc_ros.params import AUTO, Params, SPEC, validate
 from kc_ros.pipeline import Pipeline
-from kc_ros.stats import frame_reason, FrameStats
+from kc_ros.stats import frame_reason, FrameStats, tuning_report
 
 INF = float('inf')
 _INT_MAX = 2**63 - 1
 # Descriptor ranges: never stricter than `validate` (it checks open bounds)
 _RANGES = {'smoother.gamma': (0.5, INF), 'smoother.beta': (0.25, INF),
-           'smoother.cutoff_hz': (0.0, INF), 'smoother.damping': (0.0, 1.0),
+           'smoother.damping': (0.0, 1.0), 'smoother.lag_frames': (0, _INT_MAX),
+           'tuning.frames': (10, _INT_MAX),
            'smoother.max_gap': (0.0, INF), 'projection.penalty': (0.0, INF),
            'projection.tolerance': (0.0, INF), 'diagnostics_period': (0.0, INF),
            'outliers.threshold': (0.0, INF), 'outliers.iterations': (1, _INT_MAX),
@@ -99,7 +100,9 @@ class KcNode(Node):
         """Declare every parameter of SPEC; return the validated `Params`."""
         values = {}
         for name, (default, text) in SPEC.items():
-            desc = ParameterDescriptor(description=text, read_only=name in _READ_ONLY)
+            # 'auto' or a number: a parameter whose type may change
+            desc = ParameterDescriptor(description=text, read_only=name in _READ_ONLY,
+                                       dynamic_typing=name in AUTO)
             lo, hi = _RANGES.get(name, (None, None))
             if isinstance(lo, float):
                 desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
@@ -131,14 +134,22 @@ class KcNode(Node):
         try:
             start = time.perf_counter()
             markers = markers_from_cloud(msg, self._model.n_markers)
-            est = self._pipeline.step(stamp_to_sec(msg.header.stamp), markers)
+            ests = self._pipeline.push(stamp_to_sec(msg.header.stamp), markers,
+                                       tag=msg.header)
             ms = 1e3 * (time.perf_counter() - start)
         except FrameError as exc:   # CloudFormatError included
-            return self._drop(frame_reason(exc), msg, exc)
+            return self._drop(frame_reason(exc), msg.header, exc)
         except Exception as exc:   # a bug must not stop the stream
             self.get_logger().error(f'internal error: {exc!r}')
-            return self._drop('internal_error', msg, exc)
-        header, pub, model = msg.header, self._pub, self._pipeline.model
+            return self._drop('internal_error', msg.header, exc)
+        for header, exc in self._pipeline.take_late_drops():
+            self._drop(frame_reason(exc), header, exc)
+        for est in ests:
+            self._publish(est, ms / len(ests))
+
+    def _publish(self, est, ms):
+        """Publish one estimate, with the header of its input message (its tag)."""
+        header, pub, model = est.tag, self._pub, self._pipeline.model
         pub['consistent/markers'].publish(cloud_from_points(est.points, header,
                                                             status=est.point_status))
         pub['consistent/velocities'].publish(cloud_from_points(est.point_velocities, header))
@@ -149,16 +160,17 @@ class KcNode(Node):
         self._stats.published += 1
         self._stats.frame(est, ms)
 
-    def _drop(self, reason, msg, exc):
+    def _drop(self, reason, header, exc):
         self._stats.dropped[reason] = self._stats.dropped.get(reason, 0) + 1
         logger = self._warn.setdefault(reason, rclpy.logging.get_logger(self.get_logger().name))
-        stamp = msg.header.stamp
+        stamp = header.stamp
         logger.warning(f'dropped frame {stamp.sec}.{stamp.nanosec:09d} ({reason}): {exc}',
                        throttle_duration_sec=1.0)
 
     def _diagnose(self):
         stats = self._stats.report(self._params['diagnostics_period'])
         stats.update(model=self._model.name, method=self._params['method'])
+        stats.update(tuning_report(self._pipeline))
         self._pub['/diagnostics'].publish(diagnostics_from_stats(
             stats, self.get_clock().now().to_msg(), self.get_fully_qualified_name(),
             self._sub.topic_name))

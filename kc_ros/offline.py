@@ -32,7 +32,7 @@ from kc_ros.errors import BagError, FrameError, ParamError
 from kc_ros.metrics import eta, format_eta_table
 from kc_ros.mocap_files import read_mocap
 from kc_ros.model import load_model, Model
-from kc_ros.stats import frame_reason, FrameStats
+from kc_ros.stats import frame_reason, FrameStats, tuning_report
 from kc_ros.params import config_path, load_params, Params
 from kc_ros.pipeline import Pipeline
 from kc_ros.smoother import WARMUP
@@ -141,6 +141,8 @@ class ProcessSummary:
     replaced: int = 0
     not_converged: int = 0
     diagnostics: int = 0
+    tuned: dict = field(default_factory=dict)
+    lag: str = 'causal'
 
     @property
     def frames_per_second(self):
@@ -161,6 +163,11 @@ class ProcessSummary:
                  else f' (stamp {self.worst_residual_stamp_ns / 1e9:.9f} s)')
         lines.append(f'  worst constraint residual ||Phi(q)|| {self.worst_residual:.3e}{where}'
                      f'; {self.not_converged} frames not converged')
+        lines.append(f'  outputs {self.lag}')
+        if self.tuned:
+            lines.append('  auto values: ' + ', '.join(
+                f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
+                for k, v in self.tuned.items()))
         extra = f', {self.replaced} old output messages replaced' if self.replaced else ''
         lines.append(f'  {self.messages_copied} input messages copied, '
                      f'{self.diagnostics} /diagnostics written{extra}')
@@ -186,7 +193,7 @@ def _model(model, params=None):
 
 
 def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC, force=False,
-            progress=None):
+            progress=None, zero_lag=False):
     """
     Run the node's pipeline over every frame of a bag and write the outputs beside the input.
 
@@ -204,6 +211,10 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         Overwrite an existing ``out_path``.
     progress : bool, optional
         Progress bar on stderr; by default when stderr is a terminal.
+    zero_lag : bool
+        Smooth the whole trial both ways (RTS smoother for ekf, a constant-acceleration
+        RTS smoother per coordinate otherwise) before the projection; every output is
+        written after the last input frame is read.
 
     Returns
     -------
@@ -234,8 +245,11 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
                        f'{topics[input_topic].msg_type}, not {CLOUD}')
     if reader.error:
         raise BagError(f'{reader.error}; {out_path} not written')
-    run = _Run(model, params, input_topic)
+    run = _Run(model, params, input_topic, zero_lag=zero_lag)
     summary = run.summary
+    lag = params['smoother.lag_frames']
+    summary.lag = 'zero-lag (whole trial smoothed)' if zero_lag else (
+        f'{lag} frames behind (fixed-lag smoother)' if lag else 'causal')
     summary.input, summary.output = str(in_path), str(out_path)
     bar = Progress(topics[input_topic].message_count, enabled=progress)
     start = time.perf_counter()
@@ -247,6 +261,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         for topic, msg_type in OUTPUT_TOPICS.items():
             writer.add_topic(topic, msg_type, depth=params['qos_depth'])
         write = writer.write_serialized
+        log_ns = 0
         for topic, data, log_ns, publish_ns in reader.messages(decode=False):
             if topic in OUTPUT_TOPICS:
                 summary.replaced += 1
@@ -257,7 +272,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
                 for out_topic, out_data in run.frame(data, log_ns):
                     write(out_topic, out_data, log_ns, log_ns)
                 bar.update(summary.frames_in)
-        for out_topic, out_data, log_ns in run.finish():
+        for out_topic, out_data, log_ns in run.finish(log_ns):
             write(out_topic, out_data, log_ns, log_ns)
         summary.wall_s = time.perf_counter() - start
         writer.close()
@@ -281,9 +296,9 @@ class _Run:
 
     """
 
-    def __init__(self, model, params, input_topic):
+    def __init__(self, model, params, input_topic, zero_lag=False):
         self.model, self.params = model, params
-        self.pipe = Pipeline(model, params)
+        self.pipe = Pipeline(model, params, zero_lag=zero_lag)
         self.encoder = FrameEncoder(model)
         self.stats = FrameStats()
         self.period_ns = int(round(params['diagnostics_period'] * NS_PER_S))
@@ -318,14 +333,27 @@ class _Run:
         try:
             start = time.perf_counter()
             markers = markers_from_cloud(msg, self.model.n_markers)
-            est = self.pipe.step(stamp_to_sec(msg), markers)
+            ests = self.pipe.push(stamp_to_sec(msg), markers, tag=(stamp_ns, msg.frame_id))
             ms = 1e3 * (time.perf_counter() - start)
         except FrameError as exc:   # CloudFormatError included
             return self._drop(frame_reason(exc), exc, stamp_ns)
         except Exception as exc:    # as the node: a bug must not stop the stream
             return self._drop('internal_error', repr(exc), stamp_ns)
-        enc = self.encoder
-        head = enc.header(stamp_ns, msg.frame_id)
+        out = self._late_drops()
+        for est in ests:
+            out += self._outputs(est, ms / len(ests), log_ns)
+        return out
+
+    def _late_drops(self):
+        for (stamp_ns, _), exc in self.pipe.take_late_drops():
+            self._drop(frame_reason(exc), exc, stamp_ns)
+        return []
+
+    def _outputs(self, est, ms, log_ns):
+        """The output messages of one estimate (its stamp and frame id from its tag)."""
+        summary, stats, enc = self.summary, self.stats, self.encoder
+        stamp_ns, frame_id = est.tag
+        head = enc.header(stamp_ns, frame_id)
         out = [('/consistent/markers', enc.status_cloud(head, est.points, est.point_status)),
                ('/consistent/velocities', enc.cloud(head, est.point_velocities)),
                ('/consistent/accelerations', enc.cloud(head, est.point_accelerations)),
@@ -353,16 +381,32 @@ class _Run:
         self.summary.diagnostics += 1
         stats = self.stats.report(self.params['diagnostics_period'])
         stats.update(model=self.model.name, method=self.params['method'])
+        stats.update(tuning_report(self.pipe))
         msg = diagnostics_from_stats(stats, stamp_from_ns(stamp_ns), '/' + NODE_NAME,
                                      self.input_topic)
         return serialize_message(msg)
 
-    def finish(self):
-        """The closing /diagnostics (frames since the last one), as (topic, bytes, log ns)."""
+    def finish(self, log_ns=None):
+        """
+        The frames still held (lag, zero-lag, tuning), then the closing /diagnostics.
+
+        Returns (topic, bytes, log ns); the held frames are logged at ``log_ns`` (the last
+        input message's).
+        """
+        out = []
+        try:
+            ests = self.pipe.flush()
+        except Exception as exc:    # as the node: a bug must not lose the bag
+            ests = []
+            self._drop('internal_error', repr(exc), self._last[0] if self._last else 0)
+        self._late_drops()
+        for est in ests:
+            out += [(t, d, log_ns) for t, d in self._outputs(est, 0.0, log_ns)]
+        self.summary.tuned = dict(self.pipe.tuned)
         if not self._since:
-            return []
-        stamp_ns, log_ns = self._last
-        return [('/diagnostics', self._diagnostics(stamp_ns), log_ns)]
+            return out
+        stamp_ns, last_log = self._last
+        return out + [('/diagnostics', self._diagnostics(stamp_ns), max(last_log, log_ns or 0))]
 
 
 # -- fourbar ------------------------------------------------------------------------------

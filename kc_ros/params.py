@@ -20,7 +20,7 @@ import yaml
 
 
 from kc_ros.errors import ParamError
-from kc_ros.projector import METHODS
+from kc_ros.projector import METHODS as PROJECTOR_METHODS
 from kc_ros.smoother import check_newmark, newmark_from_cutoff
 
 
@@ -42,18 +42,35 @@ SPEC = {
     'model': ('fourbar.yaml', 'model file; a relative path resolves against the parameters '
                               "file's folder, then the package config folder"),
     'method': ('kcp', 'kcp (the paper: project all coordinates) | kc (Silva-Ambrosio: drivers '
-                      'held, Newton-Raphson for the rest) | raw (no projection)'),
+                      'held, Newton-Raphson for the rest) | ekf (extended Kalman filter on '
+                      'the independent coordinates, markers as measurements) | raw (no '
+                      'projection)'),
     'smoother.gamma': (3.5, 'Newmark gamma (eq. 6), >= 1/2; used when cutoff_hz is 0'),
     'smoother.beta': (40.0, 'Newmark beta (eq. 5), >= (1/2 + gamma)^2 / 4; used when '
                             'cutoff_hz is 0'),
-    'smoother.cutoff_hz': (0.0, 'Hz; > 0 derives gamma and beta from this cut-off and damping '
-                                'for each step size'),
+    'smoother.cutoff_hz': (0.0, "Hz; > 0 derives gamma and beta from this cut-off and damping "
+                                "for each step size; 'auto' chooses it by Winter's residual "
+                                "analysis of the first tuning.frames frames"),
     'smoother.damping': (0.707, 'damping ratio of the cut-off pole pair, in (0, 1]'),
+    'smoother.lag_frames': (0, 'frames: N > 0 publishes frame n - N smoothed with the frames up '
+                               'to n (fixed-lag Rauch-Tung-Striebel smoother; for kcp, kc and '
+                               'raw it replaces Newmark by a constant-acceleration Kalman '
+                               'smoother per coordinate); 0 = causal'),
     'smoother.max_gap': (0.2, 's; a gap between frames longer than this restarts the smoother'),
     'projection.penalty': (1.0e6, 'penalty factor alpha of eqs. (10)-(12), > 0'),
     'projection.tolerance': (1.0e-10, 'relative convergence tolerance (times the model length '
                                       'for |dq|, its square for |Phi|), > 0'),
     'projection.max_iterations': (50, 'position iterations per frame, >= 1'),
+    'kalman.measurement_noise': ('auto', "m; standard deviation of a marker coordinate, for ekf "
+                                         "and the lag smoother; 'auto': maximum likelihood of "
+                                         "the innovations (ekf) or the residual analysis's "
+                                         "noise level, on the first tuning.frames frames"),
+    'kalman.process_noise': ('auto', "m s^-2.5; jerk noise density of the markers' motion (the "
+                                     "square root of its spectral density q); the filter's "
+                                     "cut-off is about (q / (r h))^(1/6) / (2 pi) Hz; 'auto' as "
+                                     "kalman.measurement_noise"),
+    'tuning.frames': (100, "frames held at the start of a stream (and after a restart of the "
+                           "tuning) to choose the 'auto' values, then processed; >= 10"),
     'outliers.threshold': (0.0, 'm; > 0: a marker farther than this from the consistent model '
                                 'is down-weighted (weight (threshold / distance)^2, 0 beyond 3 '
                                 'thresholds) and the '
@@ -65,8 +82,10 @@ SPEC = {
     'qos_depth': (100, 'queue depth of the subscription and the publishers, >= 1'),
     'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
 }
-_INTS = ('projection.max_iterations', 'qos_depth', 'outliers.iterations')
-_NON_NEGATIVE_INTS = ('calibration.frames',)
+_INTS = ('projection.max_iterations', 'qos_depth', 'outliers.iterations', 'tuning.frames')
+_NON_NEGATIVE_INTS = ('calibration.frames', 'smoother.lag_frames')
+AUTO = ('smoother.cutoff_hz', 'kalman.measurement_noise', 'kalman.process_noise')
+METHODS = PROJECTOR_METHODS + ('ekf',)
 
 
 @dataclass(frozen=True)
@@ -131,6 +150,10 @@ def validate(values, source='<parameters>'):
             if not isinstance(value, str) or not value:
                 raise ParamError(f'{source}: {name}: must be a non-empty string, got {value!r}')
             continue
+        if name in AUTO and isinstance(value, str):
+            if value != 'auto':
+                raise ParamError(f"{source}: {name}: must be a number or 'auto', got {value!r}")
+            continue
         if isinstance(value, bool) or not isinstance(value, (int, float)) \
                 or not math.isfinite(value):
             raise ParamError(f'{source}: {name}: must be a finite number, got {value!r}')
@@ -152,11 +175,22 @@ def validate(values, source='<parameters>'):
     if out['outliers.threshold'] < 0:
         raise ParamError(f'{source}: outliers.threshold: must be >= 0 (0 = off), '
                          f'got {out["outliers.threshold"]!r}')
-    if out['smoother.cutoff_hz'] < 0:
-        raise ParamError(f'{source}: smoother.cutoff_hz: must be >= 0 (0 = use gamma and beta), '
-                         f'got {out["smoother.cutoff_hz"]!r}')
+    for name in ('kalman.measurement_noise', 'kalman.process_noise'):
+        if out[name] != 'auto' and out[name] <= 0:
+            raise ParamError(f"{source}: {name}: must be > 0 or 'auto', got {out[name]!r}")
+    if out['tuning.frames'] < 10:
+        raise ParamError(f'{source}: tuning.frames: must be an integer >= 10, '
+                         f'got {out["tuning.frames"]!r}')
+    cutoff = out['smoother.cutoff_hz']
+    if cutoff != 'auto' and cutoff < 0:
+        raise ParamError(f"{source}: smoother.cutoff_hz: must be >= 0 (0 = use gamma and beta) "
+                         f"or 'auto', got {cutoff!r}")
     try:
-        if out['smoother.cutoff_hz'] > 0:
+        if cutoff == 'auto':
+            if not 0 < out['smoother.damping'] <= 1:
+                raise ParamError(f'smoother.damping: must be in (0, 1], '
+                                 f'got {out["smoother.damping"]!r}')
+        elif out['smoother.cutoff_hz'] > 0:
             # The step size is only known from the stream (a cut-off above its Nyquist
             # frequency drops frames with that reason); check the map well below Nyquist.
             newmark_from_cutoff(out['smoother.cutoff_hz'], out['smoother.damping'],
@@ -208,6 +242,17 @@ def load_params(path=None, overrides=None):
     if overrides:
         values.update(_flatten(overrides, source))
     return Params(MappingProxyType(validate(values, source)), source, base)
+
+
+def parse_override(text):
+    """``'name:=value'`` -> (name, value), the value read as YAML (as ``ros2 run -p``)."""
+    name, sep, value = str(text).partition(':=')
+    if not sep or not name:
+        raise ParamError(f'parameter override {text!r}: expected NAME:=VALUE')
+    try:
+        return name.strip(), yaml.load(value, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        raise ParamError(f'parameter override {text!r}: not a YAML value ({exc})') from None
 
 
 def _node_section(data, source, node_name='kc_node'):

@@ -27,9 +27,12 @@ import math
 
 import numpy as np
 
-from kc_ros.errors import FrameError, ModelError, ParamError
+from kc_ros.autotune import choose, DEFAULT_NOISE
+from kc_ros.ekf import ModelEKF
+from kc_ros.errors import FrameError, KcError, ModelError, ParamError
+from kc_ros.kalman import CoordinateKalman
 from kc_ros.model import calibrate, fill_from_shapes, point_table
-from kc_ros.params import load_params
+from kc_ros.params import AUTO, load_params
 from kc_ros.projector import angle_function, Projector
 from kc_ros.smoother import NewmarkSmoother
 
@@ -84,10 +87,22 @@ class Estimate:
     converged: bool
     point_status: np.ndarray
     restarted: bool
+    tag: object = None
 
 
 def _wrap(x):
     return (x + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class _Frame:
+    """One input frame on its way through the pipeline (what its delayed output needs)."""
+
+    __slots__ = ('index', 't', 'h', 'restart', 'X', 'seen', 'weights', 'q_star', 'measured',
+                 'w', 'guess', 'tag', 'q_out')
+
+    def __init__(self, **kw):
+        for k in self.__slots__:
+            setattr(self, k, kw.get(k))
 
 
 class Pipeline:
@@ -97,27 +112,48 @@ class Pipeline:
     Parameters
     ----------
     model : Model
-        Calibrated (no open lengths).
+        Calibrated (no open lengths), or with ``calibration.frames`` set.
     params : Params, optional
         Defaults if omitted (`load_params`).
+    zero_lag : bool
+        Offline: smooth the whole trial both ways (`flush` returns every frame).
+
+    Frames go in with `push` (or `step`, for a configuration that answers every frame at
+    once: lag 0, no 'auto' value) and come out as `Estimate`, in input order, each with
+    the ``tag`` it was pushed with; `flush` returns what is still held at the end.
 
     """
 
-    def __init__(self, model, params=None):
+    def __init__(self, model, params=None, zero_lag=False):
         self.params = params if params is not None else load_params()
         p = self.params
+        self.method = p['method']
         self.calibration_frames = p['calibration.frames']
         if model.needs_calibration and not self.calibration_frames:
             raise ModelError(f'{model.source}: the model has open lengths (null links or '
                              f'bodies); calibrate it first (kc_bag calibrate, or '
                              f'kc_ros.model.calibrate), or set calibration.frames to calibrate '
                              f'it from the first frames of the stream')
+        self.zero_lag = bool(zero_lag)
+        self.lag = None if self.zero_lag else p['smoother.lag_frames']
+        # kcp, kc and raw with a lag: a Kalman smoother per coordinate instead of Newmark.
+        self.kalman_smoother = self.method != 'ekf' and self.lag != 0
+        uses = {'smoother.cutoff_hz': self.method != 'ekf' and not self.kalman_smoother,
+                'kalman.measurement_noise': self.method == 'ekf' or self.kalman_smoother,
+                'kalman.process_noise': self.method == 'ekf' or self.kalman_smoother}
+        self.auto = tuple(n for n in AUTO if uses[n] and p[n] == 'auto')
+        cutoff = p['smoother.cutoff_hz']
         self.smoother = NewmarkSmoother(model.n_coords, p['smoother.gamma'], p['smoother.beta'],
-                                        p['smoother.cutoff_hz'], p['smoother.damping'])
+                                        0.0 if cutoff == 'auto' else cutoff,
+                                        p['smoother.damping'])
         self.max_gap = p['smoother.max_gap']
         self.outlier_threshold = p['outliers.threshold']
         self.outlier_iterations = p['outliers.iterations']
+        self.tuning_frames = p['tuning.frames']
         self.uncalibrated = model
+        self.tuned = {}
+        self._noise = {n: (None if p[n] == 'auto' else float(p[n]))
+                       for n in ('kalman.measurement_noise', 'kalman.process_noise')}
         self._use_model(model)
         self.reset()
 
@@ -129,8 +165,9 @@ class Pipeline:
         if model.needs_calibration:
             self.projector = None
             return
-        self.projector = Projector(model, p['method'], p['projection.penalty'],
-                                   p['projection.tolerance'], p['projection.max_iterations'])
+        self.projector = Projector(model, 'kcp' if self.method == 'ekf' else self.method,
+                                   p['projection.penalty'], p['projection.tolerance'],
+                                   p['projection.max_iterations'])
         dim, n_pts = model.dimension, model.n_points
         self._n_pc = n_pts * dim
         self._angle_slice = slice(self._n_pc, model.n_coords)
@@ -138,18 +175,56 @@ class Pipeline:
         self._cons = model.constraints
         self._partners = self._point_partners()
         self._angles = angle_function(model)
+        self._make_filters()
+
+    def _make_filters(self):
+        """The EKF or the per-coordinate Kalman smoother, with the current noise values."""
+        self.ekf = self.kalman = None
+        sd, jerk = self._noise['kalman.measurement_noise'], self._noise['kalman.process_noise']
+        if sd is None or jerk is None:
+            sd, jerk = DEFAULT_NOISE        # provisional: replaced when the tuning is done
+        keep = None if self.lag is None else self.lag + 1
+        if self.method == 'ekf':
+            self.ekf = ModelEKF(self.model, self.projector, jerk ** 2, sd,
+                                keep=0 if self.lag == 0 else keep)
+        elif self.kalman_smoother:
+            self.kalman = CoordinateKalman(self.model.n_coords, jerk ** 2, sd, keep=keep)
+            self._kalman_scaled = False
+
+    def reset(self):
+        """Forget the stream (the model and parameters stay; 'auto' values are chosen again)."""
+        self.smoother.reset()
+        self._t = None          # last output frame
+        self._t_in = None       # last input frame
+        self._q = None
+        self._qd = None
+        self._qdd = None
+        self._angle_ref = None
+        self._calibration = []
+        self._held = []         # frames held for tuning
+        self._count = 0
+        self._emitted = -1
+        self._late_drops = []
+        self._tuned_now = not self.auto
+        if self.projector is not None:
+            self._make_filters()
+
+    @property
+    def immediate(self):
+        """True when every frame's estimate comes out of its own `push`."""
+        return self.lag == 0 and not self.auto
 
     def _collect_calibration(self, t, m):
         """Buffer a frame for calibration from the stream; calibrate when enough are in."""
         self._calibration.append(np.asarray(m, float)[:, :self.model.dimension].copy())
-        self._t = t                     # stamps must increase while collecting too
+        self._t_in = t                  # stamps must increase while collecting too
         n = len(self._calibration)
         if n < self.calibration_frames:
             raise FrameError(f'calibrating the model from the stream: frame {n} of '
                              f'{self.calibration_frames}', 'calibrating')
         frames = np.array(self._calibration)
         self._calibration = []
-        self._t = None
+        self._t_in = None
         try:
             model, spread = calibrate(self.uncalibrated, frames)
         except ModelError as exc:
@@ -160,16 +235,6 @@ class Pipeline:
         raise FrameError(f'calibrated the model from {n} frames (distance SD median '
                          f'{np.nanmedian(spread) * 1e3:.2f} mm)',
                          'calibrating')
-
-    def reset(self):
-        """Forget the stream (the model and parameters stay)."""
-        self.smoother.reset()
-        self._t = None
-        self._q = None
-        self._qd = None
-        self._qdd = None
-        self._angle_ref = None
-        self._calibration = []
 
     def warm_up(self):
         """
@@ -208,18 +273,19 @@ class Pipeline:
             raise FrameError(f'time {t!r} is not a number', 'time') from None
         if not math.isfinite(t):
             raise FrameError(f'time {t!r} is not finite', 'time')
-        if self._t is not None and t <= self._t:
+        if self._t_in is not None and t <= self._t_in:
             raise FrameError(f'stamp {t:.9f} s is not after the previous frame '
-                             f'({self._t:.9f} s)', 'stamp_order')
+                             f'({self._t_in:.9f} s)', 'stamp_order')
         m = np.asarray(markers, float)
         if m.ndim != 2 or m.shape[0] != model.n_markers or m.shape[1] not in (model.dimension, 3):
             raise FrameError(f'markers must have shape ({model.n_markers}, 3), got {m.shape}',
                              'shape')
         return t, m
 
-    def step(self, t, markers, weights=None):
+    # -- frames in ----------------------------------------------------------------------
+    def push(self, t, markers, weights=None, tag=None):
         """
-        Process one frame.
+        Take one frame; return the estimates that are ready (in input order).
 
         Parameters
         ----------
@@ -229,10 +295,14 @@ class Pipeline:
             Metres, in model marker order; NaN (any component) = missing.
         weights : ndarray, shape (n_markers,), optional
             Per-marker weight factors for this frame (0 = ignore the marker).
+        tag : object, optional
+            Returned as ``Estimate.tag`` (the node passes the message header).
 
         Returns
         -------
-        Estimate
+        list of Estimate
+            One per frame that is ready: this frame (causal), the frame ``lag_frames``
+            back, none while frames are held for tuning, all held ones when it is done.
 
         Raises
         ------
@@ -243,62 +313,163 @@ class Pipeline:
         t, m = self.check_frame(t, markers)
         if self.projector is None:
             self._collect_calibration(t, m)
+        self._check_markers(m, weights)
+        if not self._tuned_now:
+            self._held.append((t, m, weights, tag))
+            self._t_in = t
+            if len(self._held) < self.tuning_frames:
+                return []
+            held, self._held = self._held, []
+            self._tune(held)
+            self._tuned_now = True
+            self._t_in = None
+            out = []
+            for frame in held:
+                try:
+                    out += self._advance(self._prepare(*frame))
+                except FrameError as exc:
+                    self._late_drops.append((frame[3], exc))
+            return out
+        return self._advance(self._prepare(t, m, weights, tag))
+
+    def step(self, t, markers, weights=None):
+        """
+        Process one frame and return its `Estimate` (a configuration with `immediate`).
+
+        Raises
+        ------
+        FrameError
+            If the frame cannot be used (the stream state is left unchanged).
+        KcError
+            With a lag or an 'auto' value (use `push` and `flush`).
+
+        """
+        if not self.immediate:
+            raise KcError('Pipeline.step needs smoother.lag_frames 0 and no auto value; '
+                          'use push() and flush()')
+        return self.push(t, markers, weights)[0]
+
+    def flush(self):
+        """Estimates of the frames still held (the last ``lag_frames``, or all offline)."""
+        out = []
+        if self._held:
+            held, self._held = self._held, []
+            self._tune(held)
+            self._tuned_now = True
+            self._t_in = None
+            for frame in held:
+                try:
+                    out += self._advance(self._prepare(*frame))
+                except FrameError as exc:
+                    self._late_drops.append((frame[3], exc))
+        if self.lag == 0:
+            return out
+        lagged = self.ekf.lag if self.ekf is not None else self.kalman.lag
+        for x, tag in lagged.smooth_all():
+            frame = tag[0] if isinstance(tag, tuple) else tag
+            if frame.index > self._emitted:
+                out.append(self._smoothed_estimate(x, frame))
+        return out
+
+    def take_late_drops(self):
+        """(tag, FrameError) of held frames that failed when they were processed."""
+        drops, self._late_drops = self._late_drops, []
+        return drops
+
+    def _check_markers(self, m, weights):
+        dim = self.model.dimension
+        seen = np.isfinite(m[:, :dim]).all(axis=1)
+        if weights is not None:
+            seen &= np.asarray(weights, float).reshape(self.model.n_markers) > 0
+        if not seen.any():
+            raise FrameError('all markers missing', 'all_missing')
+
+    def _prepare(self, t, m, weights, tag):
+        """The input side of a frame: raw coordinates, raw angles, weights."""
         model, dim = self.model, self.model.dimension
         X = m[:, :dim]
         seen = np.isfinite(X).all(axis=1)
         if weights is not None:
             weights = np.asarray(weights, float).reshape(model.n_markers)
             seen &= weights > 0
-        if not seen.any():
-            raise FrameError('all markers missing', 'all_missing')
-        restart = self._t is None or (t - self._t) > self.max_gap
-        h = 0.0 if self._t is None else t - self._t
-
+        restart = self._t_in is None or (t - self._t_in) > self.max_gap
+        h = 0.0 if self._t_in is None else t - self._t_in
         n = model.n_coords
         q_star = np.full(n, np.nan)
         measured = np.zeros(n, bool)
         q_star[:self._marker_cols] = np.where(seen[:, None], X, np.nan).ravel()
         measured[:self._marker_cols] = np.repeat(seen, dim)
-
-        # Warm start of what is not measured: the previous frame, advanced by h.
-        if self._q is None:
-            q_start = self._first_guess(q_star, seen)
-        elif restart:
-            q_start = self._q.copy()
-        else:
-            q_start = self._q + h * self._qd + (0.5 * h * h) * self._qdd
-
-        # Raw angles from the raw markers, unwrapped against the previous value.
+        guess = self._first_guess(q_star, seen) if self._angle_ref is None else None
         if model.n_angles:
+            # Raw angles from the raw markers, unwrapped against the previous value.
             phi = self._angles(q_star)
-            ref = q_start[self._angle_slice] if self._angle_ref is None else self._angle_ref
+            ref = guess[self._angle_slice] if self._angle_ref is None else self._angle_ref
             ok = np.isfinite(phi)
             raw = ref + _wrap(phi - ref)
             q_star[self._angle_slice] = np.where(ok, raw, np.nan)
             measured[self._angle_slice] = ok
-            self._angle_ref = np.where(ok, raw, q_start[self._angle_slice])
-
+            self._angle_ref = np.where(ok, raw, ref)
         w = np.where(measured, model.weights, 0.0)
         if weights is not None:
             w[:self._marker_cols] *= np.repeat(np.clip(weights, 0.0, None), dim)
             measured &= w > 0
-        q_in = np.where(measured, q_star, q_start)
+        self._t_in = t
+        frame = _Frame(index=self._count, t=t, h=h, restart=restart, X=X, seen=seen,
+                       weights=weights, q_star=q_star, measured=measured, w=w, guess=guess,
+                       tag=tag)
+        self._count += 1
+        return frame
 
-        if restart:
+    def _advance(self, frame):
+        if self.ekf is not None:
+            return self._advance_ekf(frame)
+        if self.kalman is not None:
+            return self._advance_kalman(frame)
+        return [self._newmark(frame)]
+
+    def _warm_start(self, frame):
+        """Start values of what is not measured: the last output, advanced to this frame."""
+        if self._q is None:
+            return frame.guess if frame.guess is not None else self._first_guess(
+                frame.q_star, frame.seen)
+        if frame.restart or self._t is None:
+            return self._q.copy()
+        h = frame.t - self._t
+        return self._q + h * self._qd + (0.5 * h * h) * self._qdd
+
+    # -- causal Newmark + projection (the paper) ----------------------------------------
+    def _newmark(self, frame):
+        q_start = self._warm_start(frame)
+        measured = frame.measured.copy()
+        q_in = np.where(measured, frame.q_star, q_start)
+        if frame.restart:
             self.smoother.reset()
         try:
-            v, a = self.smoother.step(h, q_in)
+            v, a = self.smoother.step(frame.h, q_in)
         except ParamError as exc:      # e.g. a cut-off above this frame interval's Nyquist
             raise FrameError(str(exc), 'smoother') from None
+        q, qd, qdd, proj, weights = self._project(frame, q_in, v.copy(), a.copy(), measured)
+        if self.projector.method == 'raw':
+            keep_q = np.where(measured, q, q_in)
+            self.smoother.set_state(~measured, keep_q, qd, qdd)
+            self._store(frame.t, keep_q, np.where(measured, qd, 0.0),
+                        np.where(measured, qdd, 0.0))
+        else:
+            self.smoother.set_state(~measured, q, qd, qdd)
+            self._store(frame.t, q, qd, qdd)
+        return self._estimate(frame, q, qd, qdd, proj, weights)
+
+    def _project(self, frame, q_in, v, a, measured):
+        """Project (and reweight outliers); return q, qd, qdd, the projection, the weights."""
+        w, weights = frame.w, frame.weights
         proj = self.projector.project(q_in if self.projector.method != 'raw' else
                                       np.where(measured, q_in, np.nan),
                                       v.copy(), a.copy(), w, q_start=q_in)
-        down = None
         if self.outlier_threshold > 0 and self.projector.method != 'raw' \
                 and np.isfinite(proj.q).all():
-            proj, down = self._reweight(proj, X, seen, q_in, v, a, w)
+            proj, down = self._reweight(proj, frame.X, frame.seen, q_in, v, a, w)
             if down is not None:
-                measured[:self._marker_cols] &= np.repeat(down >= 1.0, dim)
+                measured[:self._marker_cols] &= np.repeat(down >= 1.0, self.model.dimension)
                 weights = down if weights is None else weights * down
         q, qd, qdd = proj.q, proj.qd, proj.qdd
         if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(qdd).all()):
@@ -306,14 +477,118 @@ class Pipeline:
             # and carry the unprojected frame, so that the next frame starts sanely.
             q, qd, qdd = q_in.copy(), v.copy(), a.copy()
             proj = replace(proj, q=q, qd=qd, qdd=qdd, converged=False, free=~measured)
-        if self.projector.method == 'raw':
-            keep_q = np.where(measured, q, q_in)
-            self.smoother.set_state(~measured, keep_q, qd, qdd)
-            self._store(t, keep_q, np.where(measured, qd, 0.0), np.where(measured, qdd, 0.0))
+        return q, qd, qdd, proj, weights
+
+    # -- per-coordinate Kalman smoother + projection (kcp, kc, raw with a lag) -------------
+    def _advance_kalman(self, frame):
+        kal = self.kalman
+        if not self._kalman_scaled:
+            self._scale_kalman(frame)
+        z = np.where(frame.measured, frame.q_star, np.nan)
+        if frame.restart or kal.x is None:
+            start = self._warm_start(frame)
+            kal.start(np.where(frame.measured, frame.q_star, start), tag=frame)
         else:
-            self.smoother.set_state(~measured, q, qd, qdd)
-            self._store(t, q, qd, qdd)
-        return self._estimate(t, q, qd, qdd, proj, seen, weights, restart)
+            kal.step(frame.h, z, tag=frame)
+        got = kal.lag.smooth(self.lag) if self.lag is not None else None
+        return [] if got is None else [self._smoothed_estimate(*got)]
+
+    def _scale_kalman(self, frame):
+        """Angles get the marker noise divided by their vector's length (rad)."""
+        kal, cons = self.kalman, self._cons
+        start = frame.guess if frame.guess is not None else self._first_guess(
+            frame.q_star, frame.seen)
+        sd = np.full(self.model.n_coords, np.sqrt(kal.r[0]))
+        q = np.full(self.model.n_coords, kal.q[0])
+        if self.model.n_angles:
+            P = cons.extended(np.nan_to_num(start))
+            ua, ub = cons.angle_points[:, 0], cons.angle_points[:, 1]
+            r = np.linalg.norm(P[ub] - P[ua], axis=1)
+            r = np.where(np.isfinite(r) & (r > 0), r, self.model.length_scale)
+            sd[self._angle_slice] /= r
+            q[self._angle_slice] /= r ** 2
+        kal.r, kal.q = sd ** 2, q
+        self._kalman_scaled = True
+
+    def _smoothed_estimate(self, x, frame):
+        """Project a smoothed state of a held frame; the stream's output state moves on."""
+        self._emitted = frame.index
+        if self.ekf is not None:
+            k = frame.q_out[1].size
+            proj = self.ekf.solve(x[:k], x[k:2 * k], x[2 * k:], frame.q_out[0],
+                                  frame.q_out[1])
+            q, qd, qdd = proj.q, proj.qd, proj.qdd
+            return self._estimate(frame, q, qd, qdd, proj, frame.weights,
+                                  frame.q_out[2])
+        n = self.model.n_coords
+        zs, zds, zdds = x[:n], x[n:2 * n], x[2 * n:]
+        q_start = self._warm_start(frame)
+        measured = frame.measured.copy()
+        q_in = np.where(measured, zs, q_start)
+        q, qd, qdd, proj, weights = self._project(frame, q_in, zds, zdds, measured)
+        if self.projector.method == 'raw':
+            self._store(frame.t, np.where(measured, q, q_in), np.where(measured, qd, 0.0),
+                        np.where(measured, qdd, 0.0))
+        else:
+            self._store(frame.t, q, qd, qdd)
+        return self._estimate(frame, q, qd, qdd, proj, weights)
+
+    # -- EKF on the independent coordinates -------------------------------------------
+    def _advance_ekf(self, frame):
+        ekf = self.ekf
+        if frame.restart or ekf.ind is None:
+            # A (re)start: the first frame projected as by KCP, at rest.
+            q_start = self._warm_start(frame)
+            measured = frame.measured.copy()
+            q_in = np.where(measured, frame.q_star, q_start)
+            zeros = np.zeros_like(q_in)
+            q, qd, qdd, proj, weights = self._project(frame, q_in, zeros, zeros, measured)
+            frame.q_out = (q.copy(), None, None)
+            ekf.start(q, tag=frame)
+            unknown = None
+        else:
+            factors = np.ones(self.model.n_markers) if frame.weights is None \
+                else np.clip(frame.weights, 0.0, None)
+            factors = np.where(frame.seen, factors, 0.0)
+            weights = frame.weights
+            if self.outlier_threshold > 0:
+                down = self._gate(frame, factors)
+                if down is not None:
+                    factors = factors * down
+                    weights = down if weights is None else weights * down
+            proj = ekf.step(frame.h, frame.X, factors, tag=frame)
+            q, qd, qdd = proj.q, proj.qd, proj.qdd
+            unknown = self._ekf_unknown()
+        frame.weights = weights
+        frame.q_out = (q.copy(), ekf.ind.copy(), unknown)
+        self._store(frame.t, q, qd, qdd)
+        if self.lag == 0:
+            return [self._estimate(frame, q, qd, qdd, proj, weights, unknown)]
+        got = ekf.lag.smooth(self.lag) if self.lag is not None else None
+        return [] if got is None else [self._smoothed_estimate(got[0], got[1][0])]
+
+    def _gate(self, frame, factors):
+        """Outlier factors from the innovation, widened by the prediction's uncertainty."""
+        h = frame.t - self._t
+        pred = self.ekf.prediction(h)[:self._marker_cols].reshape(frame.X.shape)
+        c = self.outlier_threshold + 3.0 * self.ekf.predicted_marker_sd(h)
+        r = np.linalg.norm(frame.X - pred, axis=1)
+        seen = factors > 0
+        new = np.where(r > c, (c / np.where(r > 0, r, 1.0)) ** 2, 1.0)
+        new = np.where(seen & (r <= 3.0 * c), new, np.where(seen, 0.0, 1.0))
+        if (new[seen] == 0.0).sum() > 0.5 * seen.sum():
+            return None      # most markers "outliers": the filter is lost, not the markers
+        return None if (new >= 1.0).all() else new
+
+    def _ekf_unknown(self):
+        """Points whose position SD exceeds ten marker noises (long occlusions): NaN."""
+        ekf = self.ekf
+        k = ekf.ind.size
+        Tp = ekf.T[:self._n_pc]
+        var = np.einsum('ij,jk,ik->i', Tp, ekf.P[:k, :k], Tp).reshape(self.model.n_points, -1)
+        limit = 10.0 * np.sqrt(ekf.r)
+        bad = np.sqrt(np.maximum(var.sum(axis=1), 0.0)) > limit
+        return bad if bad.any() else None
 
     def _reweight(self, proj, X, seen, q_in, v, a, w):
         """
@@ -386,20 +661,26 @@ class Pipeline:
             guess[self._angle_slice] = np.nan_to_num(phi)
         return guess
 
-    def _estimate(self, t, q, qd, qdd, proj, seen, weights, restart):
+    def _estimate(self, frame, q, qd, qdd, proj, weights, unknown=None):
         model, dim = self.model, self.model.dimension
         n_pts = model.n_points
         status = np.full(n_pts, SOLVED, np.int8)
-        status[:model.n_markers] = np.where(seen, MEASURED, RECONSTRUCTED)
+        status[:model.n_markers] = np.where(frame.seen, MEASURED, RECONSTRUCTED)
         if weights is not None:
-            down = (weights < 1.0) & seen
+            down = (weights < 1.0) & frame.seen
             status[:model.n_markers][down] = DOWNWEIGHTED
         free_pts = proj.free[:self._n_pc].reshape(n_pts, dim).any(axis=1)
+        if unknown is not None:
+            free_pts = free_pts | unknown
         status[free_pts] = UNRECOVERABLE
-        if proj.free.any():
+        free = proj.free
+        if unknown is not None:
+            free = free.copy()
+            free[:self._n_pc] |= np.repeat(unknown, dim)
+        if free.any():
             # What the constraints do not determine is unknown: NaN, not the warm start.
             # (The stream state keeps the finite values for the next frame's start.)
-            q, qd, qdd = (np.where(proj.free, np.nan, x) for x in (q, qd, qdd))
+            q, qd, qdd = (np.where(free, np.nan, x) for x in (q, qd, qdd))
 
         def pts(x):
             P = np.zeros((n_pts, 3))
@@ -407,14 +688,30 @@ class Pipeline:
             P[free_pts] = np.nan
             return P
 
-        return Estimate(t, q, qd, qdd, pts(q), pts(qd), pts(qdd), proj.residual,
+        return Estimate(frame.t, q, qd, qdd, pts(q), pts(qd), pts(qdd), proj.residual,
                         proj.velocity_residual, proj.acceleration_residual, proj.iterations,
-                        proj.converged, status, restart)
+                        proj.converged, status, frame.restart, frame.tag)
+
+    # -- tuning -------------------------------------------------------------------------
+    def _tune(self, held):
+        """Choose the 'auto' values from the held frames (`kc_ros.autotune`)."""
+        def make(overrides):
+            return Pipeline(self.model, self.params.replace(dict(overrides, **{
+                'smoother.lag_frames': 0, 'outliers.threshold': 0.0})))
+
+        self.tuned = choose(self.model, self.params, self.auto, held, make)
+        if 'smoother.cutoff_hz' in self.tuned:
+            self.smoother.cutoff_hz = self.tuned['smoother.cutoff_hz']
+            self.smoother._h_map = None
+        for name in ('kalman.measurement_noise', 'kalman.process_noise'):
+            if name in self.tuned:
+                self._noise[name] = self.tuned[name]
+        self._make_filters()
 
     # -- a whole trial ------------------------------------------------------------------
     def run(self, t, markers, weights=None):
         """
-        Process a whole trial with the same loop as `step` (the state is reset first).
+        Process a whole trial with the same loop as `push` (the state is reset first).
 
         Parameters
         ----------
@@ -425,17 +722,20 @@ class Pipeline:
         Returns
         -------
         Trajectory
+            Estimates tagged with their input frame index.
 
         """
         self.reset()
         estimates, dropped = [], []
         for k in range(len(t)):
             try:
-                estimates.append(self.step(t[k], markers[k],
-                                           None if weights is None else weights[k]))
+                estimates += self.push(t[k], markers[k],
+                                       None if weights is None else weights[k], tag=k)
             except FrameError as exc:
                 dropped.append((k, str(exc)))
-        return Trajectory.from_estimates(estimates, dropped)
+        estimates += self.flush()
+        dropped += [(tag, str(exc)) for tag, exc in self.take_late_drops()]
+        return Trajectory.from_estimates(estimates, sorted(dropped))
 
 
 @dataclass(frozen=True)
@@ -469,7 +769,7 @@ class Trajectory:
     @classmethod
     def from_estimates(cls, estimates, dropped=()):
         """Stack a list of `Estimate`."""
-        names = [f for f in cls.__dataclass_fields__ if f != 'dropped']
+        names = [f for f in cls.__dataclass_fields__ if f not in ('dropped', 'tag')]
         if not estimates:
             raise FrameError('no usable frame in the trial')
         return cls(**{f: np.array([getattr(e, f) for e in estimates]) for f in names},

@@ -84,3 +84,16 @@ class FrameStats:
                       'smoother_restarts': self.restarts,
                       'parameter_changes': self.changes})
         return stats
+
+
+def tuning_report(pipeline):
+    """Key-values of the pipeline's lag and of the 'auto' values it chose, for /diagnostics."""
+    lag = 'zero' if pipeline.lag is None else str(pipeline.lag)
+    out = {'lag_frames': lag}
+    if pipeline.auto:
+        out['auto'] = ', '.join(pipeline.auto)
+        out['auto.state'] = 'chosen' if pipeline.tuned else (
+            f'holding frames ({len(pipeline._held)} of {pipeline.tuning_frames})')
+    for key, value in pipeline.tuned.items():
+        out[f'auto.{key}'] = f'{value:.6g}' if isinstance(value, float) else str(value)
+    return out

@@ -21,7 +21,9 @@ FLAT = {'model': 'fourbar.yaml', 'method': 'kc', 'smoother.gamma': 2.0, 'smoothe
         'smoother.cutoff_hz': 0.0, 'smoother.damping': 0.5, 'smoother.max_gap': 0.3,
         'projection.penalty': 1.0e5, 'projection.tolerance': 1.0e-9,
         'projection.max_iterations': 30, 'outliers.threshold': 0.02, 'outliers.iterations': 2,
-        'calibration.frames': 10, 'qos_depth': 5, 'diagnostics_period': 2.0}
+        'calibration.frames': 10, 'qos_depth': 5, 'diagnostics_period': 2.0,
+        'smoother.lag_frames': 0, 'kalman.measurement_noise': 'auto',
+        'kalman.process_noise': 'auto', 'tuning.frames': 100}
 
 
 def write(tmp_path, data, name='kc_node.yaml'):
@@ -160,7 +162,7 @@ def test_gamma_beta_not_checked_with_a_cutoff():
 BAD = [
     ({'smoother.gama': 3.5}, r"unknown parameter 'smoother\.gama' \(known: model, method"),
     ({'colour': 'red'}, r"unknown parameter 'colour'"),
-    ({'method': 'fast'}, r"method: must be one of kcp, kc, raw, got 'fast'"),
+    ({'method': 'fast'}, r"method: must be one of kcp, kc, raw, ekf, got 'fast'"),
     ({'method': 5}, r'method: must be a non-empty string, got 5'),
     ({'model': ''}, r"model: must be a non-empty string, got ''"),
     ({'model': None}, r'model: must be a non-empty string, got None'),
@@ -171,7 +173,7 @@ BAD = [
     ({'smoother.beta': float('inf')}, r'smoother\.beta: must be a finite number, got inf'),
     ({'smoother.gamma': '3.5'}, r"smoother\.gamma: must be a finite number, got '3\.5'"),
     ({'smoother.cutoff_hz': -1.0}, r'smoother\.cutoff_hz: must be >= 0 \(0 = use gamma and '
-                                   r'beta\), got -1\.0'),
+                                   r"beta\) or 'auto', got -1\.0"),
     ({'smoother.damping': 1.5}, r'smoother\.damping: must be in \(0, 1\], got 1\.5'),
     ({'smoother.damping': 0.0}, r'smoother\.damping: must be in \(0, 1\], got 0\.0'),
     ({'smoother.damping': 1.5, 'smoother.cutoff_hz': 5.0},
