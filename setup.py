@@ -42,6 +42,7 @@ setup(
             'kc_node = kc_ros.node:main',
             'kc_bag = kc_ros.bag:main',
             'kc_benchmark = kc_ros.study:main',
+            'kc_compare = kc_ros.comparison:main',
         ],
     },
 )

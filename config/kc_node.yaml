@@ -8,12 +8,17 @@ kc_node:
     model: fourbar.yaml
     # kcp: the paper, all coordinates projected (penalty augmented Lagrangian)
     # kc:  Silva-Ambrosio baseline, drivers held, Newton-Raphson for the rest
+    # ekf: extended Kalman filter on the independent coordinates, markers as measurements,
+    #      the rest by the kinematic solver (consistent at all three levels)
     # raw: no projection (smoother only)
     method: kcp
     smoother:
       gamma: 3.5                # Newmark gamma (eq. 6), dimensionless, >= 1/2 (cutoff_hz 0)
       beta: 40.0                # Newmark beta (eq. 5), dimensionless, >= (1/2 + gamma)^2 / 4
-      cutoff_hz: 0.0            # Hz; > 0 derives gamma and beta from this cut-off and `damping`
+      cutoff_hz: 0.0            # Hz; > 0 derives gamma and beta from this cut-off and `damping`;
+                                # auto: Winter's residual analysis of the first tuning.frames
+      lag_frames: 0             # frames; N > 0 publishes frame n - N smoothed with frames up to n
+                                # (fixed-lag RTS smoother, stamped with frame n - N); 0 = causal
       damping: 0.707            # damping ratio of the cut-off pole pair, dimensionless, in (0, 1]
       max_gap: 0.2              # s; a gap between frames longer than this restarts the smoother
     projection:
@@ -21,6 +26,11 @@ kc_node:
       tolerance: 1.0e-10        # relative convergence tolerance (times the model length for |dq|,
                                 # its square for |Phi|), dimensionless, > 0
       max_iterations: 50        # position iterations per frame, >= 1
+    kalman:                     # ekf, and the smoother of kcp/kc/raw when lag_frames > 0
+      measurement_noise: auto   # m; SD of a marker coordinate; auto: chosen on the first frames
+      process_noise: auto       # m s^-2.5; jerk noise density of the markers' motion; auto
+    tuning:
+      frames: 100               # frames held at the start to choose the auto values, >= 10
     outliers:
       threshold: 0.0            # m; > 0: a marker farther than this from the consistent model is
                                 # down-weighted (weight (threshold / distance)^2, 0 beyond 3

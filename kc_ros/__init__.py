@@ -8,10 +8,18 @@ differentiation-projection approach for the kinematic data consistency of
 biomechanical systems". The numerics here import no ROS package.
 """
 
-from kc_ros.errors import BagError, FrameError, KcError, ModelError, ParamError
-from kc_ros.model import calibrate, load_model, Model
-from kc_ros.params import config_path, load_params, Params
-from kc_ros.pipeline import Estimate, Pipeline, Trajectory
+import os
+
+# The matrices of a frame are small: a multi-threaded BLAS only adds overhead, and on a
+# shared machine its threads stall (measured: 80 ms instead of 2.6 ms for one least-squares
+# solve of the 40-marker model). Effective only if numpy is not imported yet.
+for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+    os.environ.setdefault(_var, '1')
+
+from kc_ros.errors import BagError, FrameError, KcError, ModelError, ParamError  # noqa: E402
+from kc_ros.model import calibrate, load_model, Model  # noqa: E402
+from kc_ros.params import config_path, load_params, Params  # noqa: E402
+from kc_ros.pipeline import Estimate, Pipeline, Trajectory  # noqa: E402
 
 __all__ = ['BagError', 'calibrate', 'config_path', 'Estimate', 'FrameError', 'KcError',
            'load_model', 'load_params', 'Model', 'ModelError', 'Params', 'ParamError',

@@ -115,6 +115,13 @@ class ModelEKF:
         self._marker_cols = model.n_markers * model.dimension
         self.lag = FixedLag(keep) if keep != 0 else None
         self.repartitions = 0
+        self._dep_key = self._dep = None
+        self._process_key = None
+        try:
+            from kc_ros._kernels import evaluate
+            self._evaluate = evaluate if projector._kernel is not None else None
+        except ImportError:
+            self._evaluate = None
         self.loglik = 0.0         # log-likelihood of the innovations (after a burn-in)
         self.loglik_terms = 0
         self.reset()
@@ -131,13 +138,22 @@ class ModelEKF:
 
     # -- the kinematic solver -----------------------------------------------------------
     def _jacobian(self, q):
-        return self.cons.evaluate(q)[1]
+        if self._evaluate is None:
+            return self.cons.evaluate(q)[1]
+        cons = self.cons
+        phi = np.empty(cons.n_constraints)
+        J = np.empty((cons.n_constraints, cons.n_coords))
+        self._evaluate(np.asarray(q, float), *self.projector._kargs, phi, J, True)
+        return J
 
     def sensitivity(self, q, ind):
         """T = dq/dz at q, shape (n_coords, k): T[ind] = I, Phi_q T = 0."""
         J = self._jacobian(q)
         n = q.size
-        dep = np.setdiff1d(np.arange(n), ind)
+        key = ind.tobytes()
+        if self._dep_key != key:
+            self._dep_key, self._dep = key, np.setdiff1d(np.arange(n), ind)
+        dep = self._dep
         T = np.zeros((n, ind.size))
         T[ind, np.arange(ind.size)] = 1.0
         if dep.size and J.shape[0]:
@@ -159,7 +175,10 @@ class ModelEKF:
         dim = self.model.dimension
         Tm = T[:self._marker_cols].reshape(self.model.n_markers, dim, -1)
         g = np.sqrt((Tm ** 2).sum(axis=1)).max(axis=0)
-        return np.maximum(g, 1e-6 * self.model.length_scale)
+        # A coordinate the markers hardly see (a free joint centre direction) gets a typical
+        # scale: dividing by ~0 would blow its process noise, and the covariance, up.
+        typical = float(np.median(g)) if g.size else 1.0
+        return np.maximum(g, 0.1 * typical)
 
     # -- the filter ---------------------------------------------------------------------
     def start(self, q, tag=None, sd=(10.0, 100.0)):
@@ -184,10 +203,13 @@ class ModelEKF:
             self.lag.push(self.x, None, None, (tag, ind))
 
     def _process(self, h):
-        k = self.ind.size
-        F = np.kron(transition(h), np.eye(k))
-        Q = np.kron(jerk_covariance(h), np.diag(self._q_per))
-        return F, Q
+        key = (h, self.ind.tobytes(), self._q_per.tobytes())
+        if self._process_key != key:       # mostly the same h and partition: keep them
+            k = self.ind.size
+            self._process_key = key
+            self._FQ = (np.kron(transition(h), np.eye(k)),
+                        np.kron(jerk_covariance(h), np.diag(self._q_per)))
+        return self._FQ
 
     def prediction(self, h):
         """The predicted consistent-to-O(h^3) configuration of the next frame."""

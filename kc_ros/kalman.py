@@ -11,10 +11,11 @@ density q,
     Q = [[h^5/20, h^4/8, h^3/6], [h^4/8, h^3/3, h^2/2], [h^3/6, h^2/2, h]].
 
 With a position measurement of variance r per frame, the steady-state
-filter is a third-order low-pass whose cut-off is close to
-omega = (q / (r h))^(1/6) (the Butterworth limit of the continuous filter):
-`process_noise_from_cutoff` inverts that map, so that a cut-off frequency
-and a noise level are all a user has to choose.
+filter is a third-order low-pass whose poles lie on a circle of radius
+omega = (q / (r h))^(1/6) (the Butterworth limit of the continuous filter;
+its position response peaks near omega and falls to -3 dB at about 2.7
+omega): `process_noise_from_cutoff` maps a frequency and a noise level to q,
+and that frequency is what "cut-off" means for the Kalman parameters here.
 
 Two users: `kc_ros.ekf.ModelEKF` (the model's independent coordinates,
 markers as measurements), and `CoordinateKalman` below (every coordinate on

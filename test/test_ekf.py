@@ -1,0 +1,302 @@
+"""
+Tests of kc_ros.ekf and of ``method: ekf`` through the pipeline.
+
+Oracles: the rank of Phi_q (a partition has n_coords - rank columns and leaves a
+full-rank dependent block); the constraint equations at all three levels,
+evaluated from the model on every output frame; the exact four-bar of
+kc_ros.benchmark and the exact chain motion of kc_ros.synthetic (its velocities
+by central differences of the closed form); the paper's KCP-Newmark(3.5, 40) on
+the same trials; the zero-lag (whole-trial) pipeline run on the frames up to n
+for the fixed-lag output of frame n - N.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kc_ros.benchmark import make_fourbar_trial
+from kc_ros.ekf import partition
+from kc_ros.errors import KcError
+from kc_ros.kalman import process_noise_from_cutoff
+from kc_ros.metrics import eta
+from kc_ros.model import load_model
+from kc_ros.params import load_params
+from kc_ros.pipeline import MEASURED, Pipeline, RECONSTRUCTED
+from kc_ros.projector import angle_function
+from kc_ros.synthetic import chain_model, chain_motion, chain_trial
+
+CONFIG = Path(__file__).resolve().parent.parent / 'config'
+EKF = {'method': 'ekf', 'kalman.measurement_noise': 0.05, 'kalman.process_noise': 1.2}
+CRANK = 4
+# Consistency of the outputs, relative to the size of the terms of each equation.
+CONSISTENT = 1e-9
+
+
+@pytest.fixture(scope='module')
+def fourbar():
+    return load_model(CONFIG / 'fourbar.yaml')
+
+
+@pytest.fixture(scope='module')
+def chain():
+    return chain_model()
+
+
+def planar(markers):
+    """(n, 2, 2) marker arrays to the (n, 2, 3) of the API."""
+    return np.concatenate([markers, np.zeros(markers.shape[:-1] + (1,))], axis=-1)
+
+
+def params(overrides=None, **more):
+    return load_params(None, overrides=dict(overrides or {}, **more))
+
+
+def mean_eta(true, est):
+    """eta (%) of each coordinate, averaged over the coordinates (the crank's qdd is n/a)."""
+    return float(np.nanmean(eta(true, est)))
+
+
+def residuals(model, q, qd, qdd):
+    """
+    Relative residuals of Phi = 0, Phi_q qd = 0 and Phi_q qdd + Phidot_q qd = 0 per frame.
+
+    |Phi|_inf / L^2, |J qd|_inf / (|J|_inf |qd|_inf) and
+    |J qdd + c|_inf / (|J|_inf |qdd|_inf + |c|_inf), from the model's own equations.
+    """
+    cons, L = model.constraints, model.length_scale
+    out = []
+    for qk, vk, ak in zip(q, qd, qdd):
+        phi, J = cons.evaluate(qk)
+        c = cons.convective(qk, vk)
+        nj = np.abs(J).sum(axis=1).max()
+        sv = nj * np.abs(vk).max()
+        sa = nj * np.abs(ak).max() + np.abs(c).max()
+        out.append((np.abs(phi).max() / L ** 2,
+                    np.abs(J @ vk).max() / sv if sv > 0 else 0.0,
+                    np.abs(J @ ak + c).max() / sa if sa > 0 else 0.0))
+    return np.array(out)
+
+
+def assert_consistent(model, traj, tol=CONSISTENT):
+    for x in (traj.q, traj.qd, traj.qdd):
+        assert np.isfinite(x).all()
+    r = residuals(model, traj.q, traj.qd, traj.qdd)
+    assert r.max(axis=0).max() <= tol, r.max(axis=0)
+
+
+def push_all(pipe, t, markers):
+    """Every frame through `push` (tags = input indices), then `flush`; per-push outputs."""
+    per_push = [pipe.push(tk, mk, tag=k) for k, (tk, mk) in enumerate(zip(t, markers))]
+    return per_push, pipe.flush()
+
+
+# -- the partition -------------------------------------------------------------------------
+def test_partition_of_the_fourbar_is_the_crank(fourbar):
+    truth, _ = make_fourbar_trial('none')
+    for k in (0, 37, 120, 199):
+        J = fourbar.constraints.evaluate(truth.q[k])[1]
+        np.testing.assert_array_equal(
+            partition(J, fourbar.angle_index, fourbar.driver_index), [CRANK])
+
+
+def chain_truth(model, t, seed=0):
+    """The chain's exact q(t) in the model's coordinate order (markers, joints, angles)."""
+    markers, joints = chain_motion(t, seed=seed)
+    n = len(t)
+    q = np.zeros((n, model.n_coords))
+    pc = model.n_points * 3
+    q[:, :pc] = np.concatenate([markers, joints], axis=1).reshape(n, -1)
+    angles = angle_function(model)
+    q[:, pc:] = np.array([angles(qk) for qk in q])
+    return q
+
+
+def test_partition_of_the_chain_has_no_angles_and_a_regular_dependent_block(chain):
+    q = chain_truth(chain, np.array([0.0, 0.37]))
+    assert chain.point_names[chain.n_markers:] == tuple(f'J{k}' for k in range(1, 8))
+    for qk in q:
+        phi, J = chain.constraints.evaluate(qk)
+        assert np.abs(phi).max() < 1e-12          # the truth assembles the model
+        rank = np.linalg.matrix_rank(J)
+        ind = partition(J, chain.angle_index)
+        assert ind.size == chain.n_coords - rank == 27
+        assert np.all(np.diff(ind) > 0)
+        assert not np.isin(ind, chain.angle_index).any()
+        dep = np.setdiff1d(np.arange(chain.n_coords), ind)
+        assert np.linalg.matrix_rank(J[:, dep]) == dep.size
+        # with the model's drivers (its joint angles): they are kept, the rest fills up
+        with_drivers = partition(J, chain.angle_index, chain.driver_index)
+        assert with_drivers.size == ind.size
+        assert np.isin(chain.driver_index, with_drivers).all()
+        dep = np.setdiff1d(np.arange(chain.n_coords), with_drivers)
+        assert np.linalg.matrix_rank(J[:, dep]) == dep.size
+
+
+# -- the four-bar --------------------------------------------------------------------------
+@pytest.mark.parametrize('pattern', ['none', 'gaussian', 'sinusoidal', 'nonstationary'])
+def test_ekf_outputs_are_consistent_at_all_three_levels(fourbar, pattern):
+    truth, markers = make_fourbar_trial(pattern, 0)
+    traj = Pipeline(fourbar, params(EKF)).run(truth.t, planar(markers))
+    assert len(traj.t) == len(truth.t) and traj.dropped == []
+    assert traj.converged.all()
+    assert_consistent(fourbar, traj)     # measured: at most 5e-15 relative
+
+
+def test_ekf_on_the_clean_fourbar(fourbar):
+    truth, markers = make_fourbar_trial('none')
+    traj = Pipeline(fourbar, params(EKF)).run(truth.t, planar(markers))
+    e_q, e_qd, e_qdd = (eta(truth.q, traj.q), eta(truth.qd, traj.qd),
+                        eta(truth.qdd, traj.qdd))
+    # measured, worst coordinate: q 0.123 % (P1.y), qd 10.5 % (P1.y), qdd 13.1 % (P2.x);
+    # the filter's lag on a clean signal with noise levels set for the noisy ones
+    assert np.nanmax(e_q) < 0.15
+    assert np.nanmax(e_qd) < 12.0
+    assert np.nanmax(e_qdd) < 15.0
+    # the crank is the independent coordinate: its speed is tracked to a few percent
+    assert e_qd[CRANK] < 9.0                   # measured 7.4 %
+
+
+@pytest.mark.parametrize('pattern', ['gaussian', 'sinusoidal', 'nonstationary'])
+def test_ekf_halves_the_derivative_errors_of_kcp_newmark(fourbar, pattern):
+    # The product target: mean eta of qd and of qdd at most half the paper's method's.
+    truth, markers = make_fourbar_trial(pattern, 0)
+    kcp = Pipeline(fourbar, params()).run(truth.t, planar(markers))
+    ekf = Pipeline(fourbar, params(EKF)).run(truth.t, planar(markers))
+    # measured (kcp -> ekf): gaussian qd 19.8 -> 8.8, qdd 58.2 -> 23.7; sinusoidal
+    # 20.5 -> 8.4, 55.1 -> 16.7; nonstationary 19.4 -> 6.0, 49.0 -> 9.9
+    for field in ('qd', 'qdd'):
+        true = getattr(truth, field)
+        assert mean_eta(true, getattr(ekf, field)) <= 0.5 * mean_eta(true, getattr(kcp, field))
+
+
+def test_ekf_fills_a_missing_marker(fourbar):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    gap = slice(60, 100)
+    for missing in (0, 1):
+        mm = m.copy()
+        mm[gap, missing] = np.nan
+        traj = Pipeline(fourbar, params(EKF)).run(truth.t, mm)
+        assert len(traj.t) == len(truth.t)
+        assert_consistent(fourbar, traj)
+        status = traj.point_status
+        assert (status[gap, missing] == RECONSTRUCTED).all()
+        assert (status[gap, 1 - missing] == MEASURED).all()
+        assert (status[:gap.start] == MEASURED).all() and (status[gap.stop:] == MEASURED).all()
+        assert np.isfinite(traj.points[gap]).all()
+        # the filled marker follows the truth well inside the noise (sigma 0.1 m);
+        # measured RMS error 0.028 m (P1 missing), 0.0073 m (P2 missing)
+        err = traj.points[gap, missing, :2] - truth.markers[gap, missing]
+        assert np.sqrt(np.mean(err ** 2)) < 0.04
+
+
+def test_step_is_the_same_loop_as_run(fourbar):
+    truth, markers = make_fourbar_trial('sinusoidal', 0)
+    pipe = Pipeline(fourbar, params(EKF))
+    assert pipe.immediate
+    traj = pipe.run(truth.t, planar(markers))
+    pipe.reset()
+    steps = [pipe.step(tk, mk) for tk, mk in zip(truth.t, planar(markers))]
+    for field in ('q', 'qd', 'qdd', 'points', 'point_status'):
+        np.testing.assert_array_equal(np.array([getattr(e, field) for e in steps]),
+                                      getattr(traj, field), err_msg=field)
+
+
+# -- the chain -----------------------------------------------------------------------------
+def test_ekf_on_the_3d_chain_beats_kcp_newmark(chain):
+    t, markers = chain_trial(duration=0.5)       # 50 frames (an EKF frame costs ~20 ms)
+    d = 1e-6
+    qd_true = (chain_truth(chain, t + d) - chain_truth(chain, t - d)) / (2.0 * d)
+    sd = 0.002                                   # the trial's marker noise, m
+    jerk = float(np.sqrt(process_noise_from_cutoff(4.0, sd, 0.01)))
+    ekf = Pipeline(chain, params({'method': 'ekf', 'kalman.measurement_noise': sd,
+                                  'kalman.process_noise': jerk})).run(t, markers)
+    kcp = Pipeline(chain, params()).run(t, markers)
+    assert len(ekf.t) == len(t) and ekf.converged.all()
+    # measured, worst frame: 9e-16, 5.8e-9, 6.6e-9 (the penalty solve with weight on the
+    # 27 independents only is left at about this by its 3 refinements; kcp: 1e-15)
+    assert_consistent(chain, ekf, tol=1e-7)
+    e_ekf, e_kcp = mean_eta(qd_true, ekf.qd), mean_eta(qd_true, kcp.qd)
+    # measured: eta of qd averaged over the 148 coordinates, ekf 21.9 %, kcp 49.0 %
+    assert e_ekf < 0.6 * e_kcp, (e_ekf, e_kcp)
+
+
+# -- lag and zero lag ----------------------------------------------------------------------
+LAG5 = dict(EKF, **{'smoother.lag_frames': 5})
+
+
+def test_fixed_lag_returns_every_frame_in_order(fourbar):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    n = len(truth.t)
+    pipe = Pipeline(fourbar, params(LAG5))
+    assert not pipe.immediate
+    per_push, flushed = push_all(pipe, truth.t, m)
+    assert [len(o) for o in per_push] == [0] * 5 + [1] * (n - 5)
+    for k, out in enumerate(per_push[5:], start=5):
+        assert out[0].tag == k - 5
+        assert out[0].t == truth.t[k - 5]
+    assert [e.tag for e in flushed] == list(range(n - 5, n))
+    estimates = [o[0] for o in per_push[5:]] + flushed
+    assert [e.tag for e in estimates] == list(range(n))
+    traj = Pipeline(fourbar, params(LAG5)).run(truth.t, m)
+    np.testing.assert_array_equal(traj.t, truth.t)
+    np.testing.assert_array_equal(traj.qd, np.array([e.qd for e in estimates]))
+    assert_consistent(fourbar, traj)
+    lag0 = Pipeline(fourbar, params(EKF)).run(truth.t, m)
+    # measured: qd 8.79 -> 2.81 %, qdd 23.7 -> 18.3 %
+    assert mean_eta(truth.qd, traj.qd) < 0.5 * mean_eta(truth.qd, lag0.qd)
+    assert mean_eta(truth.qdd, traj.qdd) < 0.9 * mean_eta(truth.qdd, lag0.qdd)
+
+
+def test_fixed_lag_output_is_the_whole_trial_smoothing_of_the_frames_so_far(fourbar):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    pipe = Pipeline(fourbar, params(LAG5))
+    lagged = {e.tag: e for out in push_all(pipe, truth.t, m)[0] for e in out}
+    for k in (3, 60, 150):
+        offline = Pipeline(fourbar, params(EKF), zero_lag=True)
+        for j in range(k + 6):
+            offline.push(truth.t[j], m[j], tag=j)
+        want = [e for e in offline.flush() if e.tag == k][0]
+        for field in ('t', 'q', 'qd', 'qdd'):
+            np.testing.assert_allclose(getattr(lagged[k], field), getattr(want, field),
+                                       rtol=1e-12, atol=1e-12, err_msg=f'{field} {k}')
+
+
+def test_zero_lag_smooths_the_whole_trial(fourbar):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    n = len(truth.t)
+    pipe = Pipeline(fourbar, params(EKF), zero_lag=True)
+    assert not pipe.immediate
+    per_push, flushed = push_all(pipe, truth.t, m)
+    assert all(out == [] for out in per_push)
+    assert [e.tag for e in flushed] == list(range(n))
+    np.testing.assert_array_equal([e.t for e in flushed], truth.t)
+    traj = Pipeline(fourbar, params(EKF), zero_lag=True).run(truth.t, m)
+    assert_consistent(fourbar, traj)
+    lag5 = Pipeline(fourbar, params(LAG5)).run(truth.t, m)
+    # measured: lag 5 -> zero lag, q 0.334 -> 0.126 %, qd 2.81 -> 0.343 %,
+    # qdd 18.3 -> 0.663 %
+    for field in ('q', 'qd', 'qdd'):
+        true = getattr(truth, field)
+        assert mean_eta(true, getattr(traj, field)) < 0.5 * mean_eta(true, getattr(lag5, field))
+
+
+@pytest.mark.parametrize('overrides, zero_lag', [
+    (LAG5, False),
+    ({'method': 'ekf'}, False),                           # kalman.* default to 'auto'
+    ({'smoother.cutoff_hz': 'auto'}, False),
+    (EKF, True),
+])
+def test_step_refuses_a_lag_or_an_auto_value(fourbar, overrides, zero_lag):
+    truth, markers = make_fourbar_trial('none')
+    pipe = Pipeline(fourbar, params(overrides), zero_lag=zero_lag)
+    assert not pipe.immediate
+    with pytest.raises(KcError, match=r'Pipeline\.step needs smoother\.lag_frames 0 and no '
+                                      r"auto value; use push\(\) and flush\(\)"):
+        pipe.step(truth.t[0], planar(markers)[0])
+    # the refusal leaves the stream untouched: push still takes the first frame
+    assert pipe.push(truth.t[0], planar(markers)[0]) == []
