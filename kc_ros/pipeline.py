@@ -319,18 +319,22 @@ class Pipeline:
             self._t_in = t
             if len(self._held) < self.tuning_frames:
                 return []
-            held, self._held = self._held, []
-            self._tune(held)
-            self._tuned_now = True
-            self._t_in = None
-            out = []
-            for frame in held:
-                try:
-                    out += self._advance(self._prepare(*frame))
-                except FrameError as exc:
-                    self._late_drops.append((frame[3], exc))
-            return out
+            return self._release_held()
         return self._advance(self._prepare(t, m, weights, tag))
+
+    def _release_held(self):
+        """Tune on the held frames, then process them all; a frame that fails is kept aside."""
+        held, self._held = self._held, []
+        self._tune(held)
+        self._tuned_now = True
+        self._t_in = None
+        out = []
+        for frame in held:
+            try:
+                out += self._advance(self._prepare(*frame))
+            except FrameError as exc:
+                self._late_drops.append((frame[3], exc))
+        return out
 
     def step(self, t, markers, weights=None):
         """
@@ -351,17 +355,7 @@ class Pipeline:
 
     def flush(self):
         """Estimates of the frames still held (the last ``lag_frames``, or all offline)."""
-        out = []
-        if self._held:
-            held, self._held = self._held, []
-            self._tune(held)
-            self._tuned_now = True
-            self._t_in = None
-            for frame in held:
-                try:
-                    out += self._advance(self._prepare(*frame))
-                except FrameError as exc:
-                    self._late_drops.append((frame[3], exc))
+        out = self._release_held() if self._held else []
         if self.lag == 0:
             return out
         lagged = self.ekf.lag if self.ekf is not None else self.kalman.lag
