@@ -222,6 +222,24 @@ def test_ekf_on_the_3d_chain_beats_kcp_newmark(chain):
     assert e_ekf < 0.6 * e_kcp, (e_ekf, e_kcp)
 
 
+@pytest.mark.xfail(reason='ModelEKF keeps a partition until |T| has grown 10-fold '
+                          '(_REPARTITION_GROWTH); the penalty projection that solves the '
+                          'dependents (weight on the independents only) converges linearly, '
+                          'slower as the dependent block degrades: on the 4-body chain its '
+                          'iterations climb 7 -> 50 (projection.max_iterations) and frame 79 '
+                          'comes out unconverged with |Phi| = 2.7e-7 m^2 (1e-6 of L^2), just '
+                          'before the repartition', strict=True)
+def test_ekf_converges_on_every_frame_of_a_smaller_chain():
+    model = chain_model(n_bodies=4)
+    t, markers = chain_trial(duration=1.0, n_bodies=4)
+    sd = 0.002
+    jerk = float(np.sqrt(process_noise_from_cutoff(4.0, sd, 0.01)))
+    traj = Pipeline(model, params({'method': 'ekf', 'kalman.measurement_noise': sd,
+                                   'kalman.process_noise': jerk})).run(t, markers)
+    assert traj.converged.all(), np.flatnonzero(~traj.converged)
+    assert_consistent(model, traj)
+
+
 # -- lag and zero lag ----------------------------------------------------------------------
 LAG5 = dict(EKF, **{'smoother.lag_frames': 5})
 
@@ -283,6 +301,32 @@ def test_zero_lag_smooths_the_whole_trial(fourbar):
     for field in ('q', 'qd', 'qdd'):
         true = getattr(truth, field)
         assert mean_eta(true, getattr(traj, field)) < 0.5 * mean_eta(true, getattr(lag5, field))
+
+
+def test_a_long_gap_restarts_the_smoothing(fourbar):
+    # Frames 100-129 dropped: a 0.31 s gap (> smoother.max_gap 0.2 s) restarts the filter,
+    # and the whole-trial smoothing is that of the two pieces on their own.
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    keep = np.r_[0:100, 130:len(truth.t)]
+    t, m = truth.t[keep], planar(markers)[keep]
+    both = Pipeline(fourbar, params(EKF), zero_lag=True).run(t, m)
+    np.testing.assert_array_equal(np.flatnonzero(both.restarted), [0, 100])
+    first = Pipeline(fourbar, params(EKF), zero_lag=True).run(t[:100], m[:100])
+    second = Pipeline(fourbar, params(EKF), zero_lag=True).run(t[100:], m[100:])
+    for field in ('q', 'qd', 'qdd'):
+        np.testing.assert_array_equal(getattr(both, field)[:100], getattr(first, field))
+    # the stream keeps its angles continuous (the crank is a turn further on)
+    turns = (both.q[100:] - second.q)[:, fourbar.angle_index] / (2.0 * np.pi)
+    np.testing.assert_allclose(turns, np.round(turns), rtol=0, atol=1e-9)
+    both_q = both.q[100:].copy()
+    both_q[:, fourbar.angle_index] -= 2.0 * np.pi * np.round(turns)
+    # the restart frame's projection starts from the last output: round-off apart
+    for got, want in ((both_q, second.q), (both.qd[100:], second.qd),
+                      (both.qdd[100:], second.qdd)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    lag = Pipeline(fourbar, params(LAG5)).run(t, m)
+    np.testing.assert_array_equal(lag.t, t)
+    assert_consistent(fourbar, lag)
 
 
 @pytest.mark.parametrize('overrides, zero_lag', [

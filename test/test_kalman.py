@@ -175,6 +175,37 @@ def test_whole_trial_smoother_response_is_the_wiener_low_pass_of_the_cutoff(fc, 
     np.testing.assert_allclose(gains, 1.0 / (1.0 + (f / fc) ** 6), rtol=2e-3, atol=1e-6)
 
 
+def test_causal_filter_response_peaks_at_the_cutoff():
+    # The steady-state filter: poles on the circle of radius 2 pi fc, position response
+    # (2 w s^2 + 2 w^2 s + w^3) / (s^3 + 2 w s^2 + 2 w^2 s + w^3) in the continuous limit,
+    # sqrt(5 / 2) = 1.58 at fc and -3 dB near 2.7 fc (measured at h = 0.01: 1.51 and
+    # 2.67 fc).
+    fc, h = 2.0, 0.01
+    f = fc * np.array([0.25, 1.0, 2.4, 3.0])
+    gains = _steady_gains(fc, h, f, smoothed=False)
+    assert gains[0] == pytest.approx(1.0, abs=0.02)
+    assert gains[1] == pytest.approx(math.sqrt(2.5), rel=0.06)
+    assert gains[2] > 1.0 / math.sqrt(2.0) > gains[3]
+
+
+# -- the filter --------------------------------------------------------------------------
+def test_filter_converges_to_the_exact_quadratic():
+    rng = np.random.default_rng(3)
+    c = rng.normal(0.0, 2.0, (3, 4))            # z = c0 + c1 t + c2 t^2 / 2 per coordinate
+    h = 0.01
+    t = h * np.arange(400)
+    Z = c[0] + c[1] * t[:, None] + 0.5 * c[2] * t[:, None] ** 2
+    _, x = run_kalman(t, Z, 1.0, 1e-6, keep=0)
+    last = x[-1]
+    # measured errors at the end: 0, 1.4e-12, 1.6e-10
+    np.testing.assert_allclose(last[:, 0], Z[-1], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(last[:, 1], c[1] + c[2] * t[-1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(last[:, 2], c[2], rtol=0, atol=1e-8)
+    # and it got there early: everything after the first 50 frames is exact too
+    np.testing.assert_allclose(x[50:, :, 2], np.broadcast_to(c[2], (350, 4)), rtol=0,
+                               atol=1e-8)
+
+
 def test_filter_equals_a_textbook_filter_per_coordinate(uneven_data):
     t, Z, q, sd = uneven_data
     _, x = run_kalman(t, Z, q, sd, keep=0)

@@ -1,0 +1,191 @@
+"""
+Tests of kc_ros.autotune ('auto' parameter values) and of their parameters.
+
+Oracles: the known corruption of the benchmark trials (gaussian: sigma 0.1 m), the
+sampling theorem (a cut-off must lie below Nyquist), the same pipeline run with the
+chosen values given as numbers, and the messages of kc_ros.params.validate.
+"""
+
+from pathlib import Path
+import re
+
+import numpy as np
+import pytest
+
+from kc_ros.benchmark import GAUSSIAN_SIGMA, make_fourbar_trial
+from kc_ros.errors import ParamError
+from kc_ros.model import load_model
+from kc_ros.params import AUTO, load_params
+from kc_ros.pipeline import Pipeline
+
+CONFIG = Path(__file__).resolve().parent.parent / 'config'
+H = 0.01
+NYQUIST = 0.5 / H
+
+
+@pytest.fixture(scope='module')
+def fourbar():
+    return load_model(CONFIG / 'fourbar.yaml')
+
+
+def planar(markers):
+    """(n, 2, 2) marker arrays to the (n, 2, 3) of the API."""
+    return np.concatenate([markers, np.zeros(markers.shape[:-1] + (1,))], axis=-1)
+
+
+def params(overrides=None):
+    return load_params(None, overrides=overrides)
+
+
+def push_counts(pipe, t, markers):
+    """Number of estimates out of each push, and all of them (tags = input indices)."""
+    outs = [pipe.push(tk, mk, tag=k) for k, (tk, mk) in enumerate(zip(t, markers))]
+    return [len(o) for o in outs], [e for o in outs for e in o] + pipe.flush()
+
+
+# -- smoother.cutoff_hz: auto ----------------------------------------------------------------
+@pytest.mark.parametrize('pattern', ['none', 'gaussian', 'sinusoidal', 'nonstationary'])
+@pytest.mark.parametrize('frames', [30, 100])
+def test_cutoff_auto_holds_the_tuning_frames_then_releases_them(fourbar, pattern, frames):
+    truth, markers = make_fourbar_trial(pattern, 0)
+    n = len(truth.t)
+    pipe = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto', 'tuning.frames': frames}))
+    assert not pipe.immediate
+    counts, estimates = push_counts(pipe, truth.t, planar(markers))
+    assert counts == [0] * (frames - 1) + [frames] + [1] * (n - frames)
+    assert [e.tag for e in estimates] == list(range(n))
+    fc = pipe.tuned['smoother.cutoff_hz']
+    assert pipe.tuned['frames'] == frames
+    assert np.isfinite(fc) and 0.0 < fc < NYQUIST
+    assert pipe.smoother.cutoff_hz == fc
+    assert all(e.converged for e in estimates)
+
+
+@pytest.mark.parametrize('seed', range(5))
+def test_cutoff_auto_on_the_gaussian_fourbar(fourbar, seed):
+    truth, markers = make_fourbar_trial('gaussian', seed)
+    pipe = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'}))
+    pipe.run(truth.t, planar(markers))
+    # measured over seeds 0-9 (100 frames of a 1 Hz crank, sigma 0.1 m): 2.24 to 4.12 Hz,
+    # seed 0: 2.82 Hz; the residual analysis's noise level 0.085 to 0.107 m
+    assert 2.0 < pipe.tuned['smoother.cutoff_hz'] < 4.5
+    assert pipe.tuned['residual_noise'] == pytest.approx(GAUSSIAN_SIGMA, rel=0.2)
+
+
+def test_cutoff_auto_is_the_chosen_cutoff_given_as_a_number(fourbar):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    auto = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'}))
+    a = auto.run(truth.t, planar(markers))
+    fixed = Pipeline(fourbar, params({'smoother.cutoff_hz': auto.tuned['smoother.cutoff_hz']}))
+    assert fixed.immediate
+    b = fixed.run(truth.t, planar(markers))
+    for field in ('t', 'q', 'qd', 'qdd'):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
+def test_flush_tunes_on_fewer_frames_than_asked(fourbar):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    pipe = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'}))
+    m = planar(markers)
+    for k in range(40):
+        assert pipe.push(truth.t[k], m[k], tag=k) == []
+    out = pipe.flush()
+    assert [e.tag for e in out] == list(range(40))
+    assert pipe.tuned['frames'] == 40
+    assert 0.0 < pipe.tuned['smoother.cutoff_hz'] < NYQUIST
+
+
+# -- kalman.*: auto with ekf -----------------------------------------------------------------
+@pytest.mark.parametrize('seed', [0, 1])
+def test_ekf_auto_finds_the_marker_noise(fourbar, seed):
+    truth, markers = make_fourbar_trial('gaussian', seed)
+    pipe = Pipeline(fourbar, params({'method': 'ekf'}))      # kalman.* default to 'auto'
+    assert pipe.auto == ('kalman.measurement_noise', 'kalman.process_noise')
+    counts, estimates = push_counts(pipe, truth.t, planar(markers))
+    assert counts[:100] == [0] * 99 + [100]
+    assert [e.tag for e in estimates] == list(range(len(truth.t)))
+    tuned = pipe.tuned
+    # measured over seeds 0-9: 0.085 to 0.107 m (the grid's noise factor 1 always wins)
+    assert GAUSSIAN_SIGMA / 3.0 < tuned['kalman.measurement_noise'] < 3.0 * GAUSSIAN_SIGMA
+    assert np.isfinite(tuned['kalman.process_noise']) and tuned['kalman.process_noise'] > 0
+    assert 0.0 < tuned['kalman.cutoff_hz'] < NYQUIST
+    assert np.isfinite(tuned['likelihood'])
+    # the chosen values, given as numbers, give the same trial
+    fixed = Pipeline(fourbar, params({
+        'method': 'ekf', 'kalman.measurement_noise': tuned['kalman.measurement_noise'],
+        'kalman.process_noise': tuned['kalman.process_noise']}))
+    b = fixed.run(truth.t, planar(markers))
+    np.testing.assert_array_equal(np.array([e.qd for e in estimates]), b.qd)
+
+
+@pytest.mark.xfail(reason="tuning.frames accepts 10 to 19, but the residual analysis needs 20 "
+                          "finite samples (kc_ros.tuning.MIN_SAMPLES) and the likelihood "
+                          "counts no innovation before 10 frames (ekf._BURN_IN): every grid "
+                          "point scores -inf and the first one (the 1e-3 L noise floor, "
+                          "0.008 m) is chosen silently", strict=True)
+def test_ekf_auto_with_the_fewest_tuning_frames_allowed(fourbar):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    pipe = Pipeline(fourbar, params({'method': 'ekf', 'tuning.frames': 10}))
+    pipe.run(truth.t, planar(markers))
+    assert GAUSSIAN_SIGMA / 3.0 < pipe.tuned['kalman.measurement_noise'] \
+        < 3.0 * GAUSSIAN_SIGMA
+
+
+# -- the parameters ----------------------------------------------------------------------
+@pytest.mark.parametrize('name', AUTO)
+def test_auto_is_accepted_for_the_three_names(name):
+    assert set(AUTO) == {'smoother.cutoff_hz', 'kalman.measurement_noise',
+                         'kalman.process_noise'}
+    assert params({name: 'auto'})[name] == 'auto'
+    assert params({name: 0.5})[name] == 0.5
+
+
+@pytest.mark.parametrize('name', AUTO)
+@pytest.mark.parametrize('value', ['Auto', 'fast', '', '0.5'])
+def test_other_strings_are_refused_for_the_three_names(name, value):
+    with pytest.raises(ParamError, match=re.escape(f"{name}: must be a number or 'auto', "
+                                                   f'got {value!r}')):
+        params({name: value})
+
+
+@pytest.mark.parametrize('name', ['smoother.gamma', 'smoother.max_gap', 'tuning.frames'])
+def test_auto_is_refused_elsewhere(name):
+    with pytest.raises(ParamError, match=re.escape(f"{name}: must be a finite number, "
+                                                   f"got 'auto'")):
+        params({name: 'auto'})
+
+
+def test_tuning_frames_must_be_at_least_ten():
+    assert params({'tuning.frames': 10})['tuning.frames'] == 10
+    assert params()['tuning.frames'] == 100
+    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer >= 10, '
+                                                   'got 9')):
+        params({'tuning.frames': 9})
+    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer')):
+        params({'tuning.frames': 20.5})
+
+
+@pytest.mark.xfail(reason="tuning.frames 0 (or a negative value) is refused with 'must be an "
+                          "integer >= 1', though the bound is 10", strict=True)
+def test_tuning_frames_zero_is_told_the_real_bound():
+    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer >= 10, '
+                                                   'got 0')):
+        params({'tuning.frames': 0})
+
+
+@pytest.mark.parametrize('value', [-1, -5, 2.5])
+def test_lag_frames_must_be_a_non_negative_integer(value):
+    with pytest.raises(ParamError, match=re.escape('smoother.lag_frames: must be an integer '
+                                                   f'>= 0, got {value!r}')):
+        params({'smoother.lag_frames': value})
+    assert params({'smoother.lag_frames': 0})['smoother.lag_frames'] == 0
+    assert params({'smoother.lag_frames': 5.0})['smoother.lag_frames'] == 5
+
+
+@pytest.mark.parametrize('name', ['kalman.measurement_noise', 'kalman.process_noise'])
+@pytest.mark.parametrize('value', [0, 0.0, -0.1])
+def test_kalman_noises_must_be_positive(name, value):
+    with pytest.raises(ParamError, match=re.escape(f"{name}: must be > 0 or 'auto', "
+                                                   f'got {float(value)!r}')):
+        params({name: value})
+    assert params({name: 1e-6})[name] == 1e-6
