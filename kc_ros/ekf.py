@@ -318,25 +318,7 @@ class ModelEKF:
         self.repartitions += 1
         return G, G_back
 
-    # -- smoothing ----------------------------------------------------------------------
-    def _project_state(self, x, ind, q_start):
+    def solve_state(self, x, ind, q_start):
+        """`solve` for a stacked state (z, zdot, zddot) in the independents ``ind``."""
         k = ind.size
         return self.solve(x[:k], x[k:2 * k], x[2 * k:], q_start, ind)
-
-    def smoothed(self, lag, q_start):
-        """The projection of the frame ``lag`` back, smoothed; and its tag (None if not yet)."""
-        got = self.lag.smooth(lag)
-        if got is None:
-            return None
-        x, (tag, ind) = got
-        return self._project_state(x, ind, q_start(tag)), tag
-
-    def smoothed_all(self, q_start):
-        """Projections and tags of every kept frame, smoothed, oldest first."""
-        return [(self._project_state(x, ind, q_start(tag)), tag)
-                for x, (tag, ind) in self.lag.smooth_all()]
-
-
-def measurement_sd_default(model):
-    """A marker noise level for a model without tuning: 1 % of its length scale, m."""
-    return 0.01 * model.length_scale if math.isfinite(model.length_scale) else 0.01

@@ -159,16 +159,7 @@ class FixedLag:
             return None
         xs = self._x[-1]
         for k in range(n - 2, n - 2 - lag, -1):
-            C = self._gain[k]
-            if C is None:
-                # A restart lies between k and the newest: frame k stays filtered.
-                xs = self._x[k]
-                continue
-            d = xs - self._xp[k + 1]
-            back = self._back[k + 1]
-            if back is not None:
-                d = back @ d
-            xs = self._x[k] + C @ d                  # RTS: x_s = x_f + C (x_s' - x_p')
+            xs = self._back_step(k, xs)
         return xs, self._tags[n - 1 - lag]
 
     def smooth_all(self):
@@ -178,17 +169,21 @@ class FixedLag:
         xs = self._x[-1] if n else None
         for k in range(n - 1, -1, -1):
             if k < n - 1:
-                C = self._gain[k]
-                if C is None:
-                    xs = self._x[k]
-                else:
-                    d = xs - self._xp[k + 1]
-                    back = self._back[k + 1]
-                    if back is not None:
-                        d = back @ d
-                    xs = self._x[k] + C @ d
+                xs = self._back_step(k, xs)
             out[k] = (xs, self._tags[k])
         return out
+
+    def _back_step(self, k, xs_next):
+        """The smoothed state of kept frame k from that of frame k + 1."""
+        C = self._gain[k]
+        if C is None:
+            # A restart lies between k and k + 1: frame k stays filtered.
+            return self._x[k]
+        d = xs_next - self._xp[k + 1]
+        back = self._back[k + 1]
+        if back is not None:
+            d = back @ d
+        return self._x[k] + C @ d                    # RTS: x_s = x_f + C (x_s' - x_p')
 
 
 class CoordinateKalman:
@@ -269,10 +264,6 @@ class CoordinateKalman:
             self.lag.push(x.T.ravel(), xp.T.ravel(), _block_diagonal(C), tag)
         self.x, self.P = x, P
         return x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy()
-
-    def set_state(self, mask, z, zd, zdd):
-        """Overwrite the masked coordinates' state (kept consistent by the caller)."""
-        self.x[mask, 0], self.x[mask, 1], self.x[mask, 2] = z[mask], zd[mask], zdd[mask]
 
 
 class _block_diagonal:

@@ -339,15 +339,16 @@ class _Run:
             return self._drop(frame_reason(exc), exc, stamp_ns)
         except Exception as exc:    # as the node: a bug must not stop the stream
             return self._drop('internal_error', repr(exc), stamp_ns)
-        out = self._late_drops()
+        self._late_drops()
+        out = []
         for est in ests:
             out += self._outputs(est, ms / len(ests), log_ns)
         return out
 
     def _late_drops(self):
+        """Count the held frames that failed when the pipeline processed them."""
         for (stamp_ns, _), exc in self.pipe.take_late_drops():
             self._drop(frame_reason(exc), exc, stamp_ns)
-        return []
 
     def _outputs(self, est, ms, log_ns):
         """The output messages of one estimate (its stamp and frame id from its tag)."""

@@ -90,6 +90,17 @@ class Estimate:
     tag: object = None
 
 
+def outlier_factors(r, c, seen):
+    """
+    Weight factors of markers at distances r from the model: (c / r)^2 beyond c, 0 beyond 3 c.
+
+    Markers not seen keep 1 (they carry no weight anyway); c may be one threshold or one
+    per marker.
+    """
+    new = np.where(r > c, (c / np.where(r > 0, r, 1.0)) ** 2, 1.0)
+    return np.where(seen & (r <= 3.0 * c), new, np.where(seen, 0.0, 1.0))
+
+
 def _wrap(x):
     return (x + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -208,6 +219,11 @@ class Pipeline:
         self._tuned_now = not self.auto
         if self.projector is not None:
             self._make_filters()
+
+    @property
+    def held(self):
+        """Frames held for tuning, not yet processed."""
+        return len(self._held)
 
     @property
     def immediate(self):
@@ -508,9 +524,7 @@ class Pipeline:
         """Project a smoothed state of a held frame; the stream's output state moves on."""
         self._emitted = frame.index
         if self.ekf is not None:
-            k = frame.q_out[1].size
-            proj = self.ekf.solve(x[:k], x[k:2 * k], x[2 * k:], frame.q_out[0],
-                                  frame.q_out[1])
+            proj = self.ekf.solve_state(x, frame.q_out[1], frame.q_out[0])
             q, qd, qdd = proj.q, proj.qd, proj.qdd
             return self._estimate(frame, q, qd, qdd, proj, frame.weights,
                                   frame.q_out[2])
@@ -568,8 +582,7 @@ class Pipeline:
         c = self.outlier_threshold + 3.0 * self.ekf.predicted_marker_sd(h)
         r = np.linalg.norm(frame.X - pred, axis=1)
         seen = factors > 0
-        new = np.where(r > c, (c / np.where(r > 0, r, 1.0)) ** 2, 1.0)
-        new = np.where(seen & (r <= 3.0 * c), new, np.where(seen, 0.0, 1.0))
+        new = outlier_factors(r, c, seen)
         if (new[seen] == 0.0).sum() > 0.5 * seen.sum():
             return None      # most markers "outliers": the filter is lost, not the markers
         return None if (new >= 1.0).all() else new
@@ -602,8 +615,7 @@ class Pipeline:
         for _ in range(self.outlier_iterations):
             P = proj.q[:self._marker_cols].reshape(-1, dim)
             r = np.linalg.norm(P - X, axis=1)
-            new = np.where(r > c, (c / np.where(r > 0, r, 1.0)) ** 2, 1.0)
-            new = np.where(seen & (r <= 3.0 * c), new, np.where(seen, 0.0, 1.0))
+            new = outlier_factors(r, c, seen)
             if np.allclose(new, factors, rtol=1e-3, atol=1e-6):
                 break
             factors = new

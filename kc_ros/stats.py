@@ -93,7 +93,7 @@ def tuning_report(pipeline):
     if pipeline.auto:
         out['auto'] = ', '.join(pipeline.auto)
         out['auto.state'] = 'chosen' if pipeline.tuned else (
-            f'holding frames ({len(pipeline._held)} of {pipeline.tuning_frames})')
+            f'holding frames ({pipeline.held} of {pipeline.tuning_frames})')
     for key, value in pipeline.tuned.items():
         out[f'auto.{key}'] = f'{value:.6g}' if isinstance(value, float) else str(value)
     return out
