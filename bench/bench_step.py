@@ -2,7 +2,9 @@
 Speed of one Pipeline.step and of the offline batch loop.
 
 Prints the median and 99th percentile of the time of one `Pipeline.step` for
-the four-bar and for the synthetic 3D chain of 40 markers on 8 bodies, and the
+the four-bar and for the synthetic 3D chain of 40 markers on 8 bodies (methods
+kcp, kc, and ekf with fixed noise values: config/fourbar_ekf.yaml's for the
+four-bar, the chain's 2 mm and a 4 Hz jerk level for the chain), and the
 batch throughput (`Pipeline.run`) in frames per second. Times are wall-clock
 on this machine; compare the figures of one run with each other.
 
@@ -20,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kc_ros import config_path, load_model, load_params, Pipeline  # noqa: E402
 from kc_ros.benchmark import make_fourbar_trial  # noqa: E402
+from kc_ros.kalman import process_noise_from_cutoff  # noqa: E402
 from kc_ros.synthetic import chain_model, chain_trial  # noqa: E402
 
 
@@ -49,10 +52,16 @@ def main(argv=None):
     ct, c_markers = chain_trial(duration=2.0, rate=100.0, noise=0.002)
     print(f'{"model":<28}{"method":>7}{"median us":>11}{"p99 us":>10}{"iters":>7}'
           f'{"conv %":>8}{"batch fps":>11}')
-    for label, model, t, markers in (('fourbar (2 markers)', fourbar, truth.t, fb_markers),
-                                     ('chain40 (40 markers, 8 bodies)', chain, ct, c_markers)):
-        for method in ('kcp', 'kc'):
-            params = load_params(None, {'method': method})
+    chain_jerk = float(np.sqrt(process_noise_from_cutoff(4.0, 0.002, 0.01)))
+    ekf = {'fourbar': {'method': 'ekf', 'kalman.measurement_noise': 0.05,
+                       'kalman.process_noise': 1.2},
+           'chain': {'method': 'ekf', 'kalman.measurement_noise': 0.002,
+                     'kalman.process_noise': chain_jerk}}
+    for label, key, model, t, markers in (
+            ('fourbar (2 markers)', 'fourbar', fourbar, truth.t, fb_markers),
+            ('chain40 (40 markers, 8 bodies)', 'chain', chain, ct, c_markers)):
+        for method in ('kcp', 'kc', 'ekf'):
+            params = load_params(None, ekf[key] if method == 'ekf' else {'method': method})
             reps = args.repeats if model is fourbar else 1
             times, its, conv = time_steps(model, params, t, markers, reps)
             pipe = Pipeline(model, params)

@@ -30,7 +30,7 @@ kc_node:
       measurement_noise: auto   # m; SD of a marker coordinate; auto: chosen on the first frames
       process_noise: auto       # m s^-2.5; jerk noise density of the markers' motion; auto
     tuning:
-      frames: 100               # frames held at the start to choose the auto values, >= 10
+      frames: 100               # frames held at the start to choose the auto values, >= 30
     outliers:
       threshold: 0.0            # m; > 0: a marker farther than this from the consistent model is
                                 # down-weighted (weight (threshold / distance)^2, 0 beyond 3

@@ -31,9 +31,16 @@ import numpy as np
 import scipy.linalg
 
 from kc_ros.kalman import FixedLag, jerk_covariance, transition
+from kc_ros.projector import Projection
 
-# A partition is changed when |T| grows past this multiple of its size at the partition.
-_REPARTITION_GROWTH = 10.0
+# A partition is changed when |T| grows past this multiple of its size at the partition,
+_REPARTITION_GROWTH = 3.0
+# or when the dependent block's reciprocal condition number falls below this fraction of
+# its value at the partition.
+_CONDITION_DROP = 0.2
+# Newton iterations of the dependent coordinates (quadratic: 2-3 from the prediction).
+_NEWTON_ITERATIONS = 12
+_HALVINGS = 4
 # Frames after a (re)start whose innovations do not count in the likelihood.
 _BURN_IN = 10
 # Angle columns are scaled by this before the pivoted QR, so that angles become dependent.
@@ -115,13 +122,14 @@ class ModelEKF:
         self._marker_cols = model.n_markers * model.dimension
         self.lag = FixedLag(keep) if keep != 0 else None
         self.repartitions = 0
+        self.nearest_frames = 0   # frames whose update had to be projected (`nearest`)
         self._dep_key = self._dep = None
         self._process_key = None
-        try:
-            from kc_ros._kernels import evaluate
-            self._evaluate = evaluate if projector._kernel is not None else None
-        except ImportError:
-            self._evaluate = None
+        self._evaluate = self._convective_kernel = None
+        if projector._kernel is not None:
+            from kc_ros._kernels import convective, evaluate
+            self._evaluate, self._convective_kernel = evaluate, convective
+        self.last_T, self.last_rcond = None, 1.0
         self.loglik = 0.0         # log-likelihood of the innovations (after a burn-in)
         self.loglik_terms = 0
         self.reset()
@@ -137,38 +145,169 @@ class ModelEKF:
             self.lag.reset()
 
     # -- the kinematic solver -----------------------------------------------------------
-    def _jacobian(self, q):
+    def _constraints(self, q, want_jac=True):
+        """Phi(q) and Phi_q(q), compiled where possible."""
         if self._evaluate is None:
-            return self.cons.evaluate(q)[1]
+            return self.cons.evaluate(q, jacobian=want_jac)
         cons = self.cons
         phi = np.empty(cons.n_constraints)
         J = np.empty((cons.n_constraints, cons.n_coords))
-        self._evaluate(np.asarray(q, float), *self.projector._kargs, phi, J, True)
-        return J
+        self._evaluate(np.asarray(q, float), *self.projector._kargs, phi, J, want_jac)
+        return phi, J
 
-    def sensitivity(self, q, ind):
-        """T = dq/dz at q, shape (n_coords, k): T[ind] = I, Phi_q T = 0."""
-        J = self._jacobian(q)
-        n = q.size
+    def _jacobian(self, q):
+        return self._constraints(q)[1]
+
+    def _convective(self, q, qd):
+        if self._convective_kernel is None:
+            return self.cons.convective(q, qd)
+        out = np.empty(self.cons.n_constraints)
+        dim, n_pts, pairs, _, angp, const = self.projector._kargs
+        self._convective_kernel(q, qd, dim, n_pts, pairs, angp, const, out)
+        return out
+
+    def _blocks(self, ind, J):
+        """
+        The dependent columns of ``ind``'s partition and a square row subset of them.
+
+        Phi_q[:, dep] has full column rank (the dependents are the pivots of `partition`);
+        where the constraints are redundant (every pair of a rigid body of 4+ markers) the
+        pivot rows of a QR of its transpose give a square, non-singular block, and Newton on
+        those rows satisfies the others too (they are consequences of them near the
+        manifold).
+        """
         key = ind.tobytes()
-        if self._dep_key != key:
-            self._dep_key, self._dep = key, np.setdiff1d(np.arange(n), ind)
-        dep = self._dep
-        T = np.zeros((n, ind.size))
-        T[ind, np.arange(ind.size)] = 1.0
-        if dep.size and J.shape[0]:
-            T[dep] = -np.linalg.lstsq(J[:, dep], J[:, ind], rcond=None)[0]
-        return T
+        if self._dep_key == key:
+            return self._dep
+        n = J.shape[1]
+        dep = np.setdiff1d(np.arange(n), ind)
+        if dep.size and J.shape[0] > dep.size:
+            _, _, piv = scipy.linalg.qr(J[:, dep].T, mode='economic', pivoting=True)
+            rows = np.sort(piv[:dep.size])
+        else:
+            rows = np.arange(J.shape[0])
+        self._dep_key, self._dep = key, (dep, rows)
+        return self._dep
+
+    def _factor(self, J, dep, rows):
+        """LU of the square dependent block; None where it is singular or not finite."""
+        A = J[np.ix_(rows, dep)]
+        if not np.isfinite(A).all():
+            return None
+        lu = scipy.linalg.lu_factor(A, check_finite=False)
+        if not np.all(np.abs(np.diag(lu[0])) > 0):
+            return None
+        return lu
+
+    def _rcond(self, lu, J, dep, rows):
+        """Reciprocal condition number (1-norm) of the dependent block from its LU."""
+        anorm = np.abs(J[np.ix_(rows, dep)]).sum(axis=0).max()
+        rc, _ = scipy.linalg.lapack.dgecon(lu[0], anorm, norm='1')
+        return float(rc)
 
     def solve(self, z, zd, zdd, q_start, ind=None):
-        """Consistent q, qdot, qddot with the independents held at z, zdot, zddot."""
+        """
+        Consistent q, qdot, qddot with the independents held at z, zdot, zddot.
+
+        Newton-Raphson on the dependent coordinates from ``q_start`` (quadratic: two or
+        three factorisations from the prediction), then the velocity and acceleration
+        equations with the same factorisation: qdot = T zdot and
+        qddot = T zddot - Phi_dep^-1 Phidot_q qdot, T = dq/dz (kept in ``last_T``).
+        """
         ind = self.ind if ind is None else ind
-        n = self.model.n_coords
-        w = np.zeros(n)
-        w[ind] = 1.0
-        qs, qds, qdds = np.array(q_start, float), np.zeros(n), np.zeros(n)
-        qs[ind], qds[ind], qdds[ind] = z, zd, zdd
-        return self.projector.project(qs, qds, qdds, w, q_start=qs)
+        n, k = self.model.n_coords, ind.size
+        q = np.array(q_start, float)
+        q[ind] = z
+        phi, J = self._constraints(q)
+        dep, rows = self._blocks(ind, J)
+        converged, lu, fresh, iterations = False, None, False, 0
+        if not dep.size:
+            converged = True
+        for iterations in range(1, _NEWTON_ITERATIONS + 1):
+            if converged or not np.isfinite(phi).all():
+                break
+            r = phi[rows]
+            size = np.abs(r).max(initial=0.0)
+            if size <= self.projector.phi_tol:
+                converged = True
+                break
+            if lu is None:
+                lu, fresh = self._factor(J, dep, rows), True
+                if lu is None:
+                    break
+            # Chord steps: the factorisation is kept while |Phi| falls at least tenfold a
+            # step (from the first-order update it falls ~100-fold); else it is renewed.
+            dq = scipy.linalg.lu_solve(lu, r, check_finite=False)
+            q0 = q[dep].copy()
+            for _ in range(_HALVINGS + 1):       # backtracking on |Phi| (rarely taken)
+                q[dep] = q0 - dq
+                phi, J = self._constraints(q)
+                new = np.abs(phi[rows]).max(initial=0.0)
+                if new < size or not np.isfinite(phi).all():
+                    break
+                dq = 0.5 * dq
+            fresh = False
+            if not new < 0.1 * size:
+                lu = None
+        if converged and dep.size and not fresh:
+            lu = self._factor(J, dep, rows)       # the rates need Phi_q at the solution
+            converged = lu is not None
+        T = np.zeros((n, k))
+        T[ind, np.arange(k)] = 1.0
+        qd, qdd = np.full(n, np.nan), np.full(n, np.nan)
+        if converged:
+            if lu is not None:
+                T[dep] = -scipy.linalg.lu_solve(lu, J[np.ix_(rows, ind)], check_finite=False)
+            qd = T @ zd
+            c = self._convective(q, qd)
+            qdd = T @ zdd
+            if lu is not None:
+                qdd[dep] -= scipy.linalg.lu_solve(lu, c[rows], check_finite=False)
+            res = (float(np.linalg.norm(phi)), float(np.linalg.norm(J @ qd)),
+                   float(np.linalg.norm(J @ qdd + c)))
+            self.last_rcond = self._rcond(lu, J, dep, rows) if lu is not None else 1.0
+        else:
+            # Reported unconverged; the outputs stay finite: the last iterate (or the
+            # start) and the rates through the last frame's T.
+            if not np.isfinite(q).all():
+                q = np.array(q_start, float)
+                q[ind] = z
+            if self.T is not None and self.T.shape[1] == k:
+                T = self.T
+            qd, qdd = T @ zd, T @ zdd
+            phi, J = self._constraints(q)
+            res = (float(np.linalg.norm(phi)), float(np.linalg.norm(J @ qd)), np.nan)
+            self.last_rcond = 0.0
+        self.last_T = T
+        return Projection(q, qd, qdd, np.zeros(self.cons.n_constraints), *res, iterations,
+                          converged, np.zeros(n, bool))
+
+    def nearest(self, q, qd, qdd):
+        """
+        The KCP projection of q, qdot, qddot (weights on the points, the angles follow).
+
+        For a frame whose independents Newton cannot complete: it always has a solution,
+        the nearest consistent configuration to the first-order update of every point.
+        """
+        w = np.zeros(self.model.n_coords)
+        w[:self.model.n_points * self.model.dimension] = 1.0
+        if not self.model.n_points * self.model.dimension:
+            w[:] = 1.0
+        return self.projector.project(q, qd, qdd, w, q_start=q)
+
+    def sensitivity(self, q, ind):
+        """T = dq/dz at a consistent q, shape (n_coords, k): T[ind] = I, Phi_q T = 0."""
+        J = self._jacobian(q)
+        dep, rows = self._blocks(ind, J)
+        T = np.zeros((q.size, ind.size))
+        T[ind, np.arange(ind.size)] = 1.0
+        if dep.size:
+            lu = self._factor(J, dep, rows)
+            if lu is not None:
+                T[dep] = -scipy.linalg.lu_solve(lu, J[np.ix_(rows, ind)], check_finite=False)
+            else:     # a singular block (the partition is changed next): least norm
+                T[dep] = -np.linalg.lstsq(J[:, dep], J[:, ind], rcond=None)[0]
+        return T
 
     def _scales(self, T):
         """How far the markers move per unit of each independent coordinate (>= tiny)."""
@@ -189,12 +328,9 @@ class ModelEKF:
         acceleration (m/s^2).
         """
         ind = partition(self._jacobian(q), self.model.angle_index, self.model.driver_index)
-        self.ind = ind
-        self.T = self.sensitivity(q, ind)
-        self._t_size = np.abs(self.T).max()
+        self._adopt(ind, q)
         k = ind.size
         g = self._scales(self.T)
-        self._q_per = self.process_noise / g ** 2
         self.x = np.concatenate((q[ind], np.zeros(2 * k)))
         self.P = np.diag(np.concatenate((self.r / g ** 2, (sd[0] / g) ** 2, (sd[1] / g) ** 2)))
         self.q, self.qd, self.qdd = q.copy(), np.zeros_like(q), np.zeros_like(q)
@@ -221,7 +357,7 @@ class ModelEKF:
         k = self.ind.size
         Pp = (F @ self.P @ F.T + Q)[:k, :k]
         Tm = self.T[:self._marker_cols]
-        var = np.einsum('ij,jk,ik->i', Tm, Pp, Tm).reshape(self.model.n_markers, -1).sum(1)
+        var = ((Tm @ Pp) * Tm).sum(axis=1).reshape(self.model.n_markers, -1).sum(axis=1)
         return np.sqrt(np.maximum(var, 0.0))
 
     def step(self, h, markers, factors, tag=None):
@@ -273,52 +409,95 @@ class ModelEKF:
             x = xp + K @ y
             P = Pp - K @ PHt.T
             P = 0.5 * (P + P.T)
-        proj = self.solve(x[:k], x[k:2 * k], x[2 * k:], q_pred)
         gain_prev = None
         if self.lag is not None:
             gain_prev = scipy.linalg.solve(Pp, F @ self.P, assume_a='pos').T
+        # Newton starts from the first-order update of every coordinate.
+        q_lin = q_pred + self.T @ (x[:k] - q_pred[self.ind])
+        proj = self.solve(x[:k], x[k:2 * k], x[2 * k:], q_lin)
+        if not proj.converged:
+            # The update left the domain of the independents (no dependents satisfy the
+            # constraints with them: a large innovation on a small body): every coordinate
+            # moved to first order, then projected (`nearest`); that is the state.
+            proj = self.nearest(q_lin, self.T @ x[k:2 * k], self.T @ x[2 * k:])
+            if proj.converged:
+                ind = self.ind
+                x = np.concatenate((proj.q[ind], proj.qd[ind], proj.qdd[ind]))
+                # The partition is changed next (last_rcond is 0); its covariance map is
+                # the last frame's T: at the projection T may be singular (the projection
+                # lands on the edge of the old independents' domain).
+                self.last_T = self.T
+                self.nearest_frames += 1
         self.x, self.P = x, P
         maps = None
-        if np.isfinite(proj.q).all() and np.isfinite(proj.qd).all() \
-                and np.isfinite(proj.qdd).all():
+        if proj.converged:
             self.q, self.qd, self.qdd = proj.q.copy(), proj.qd.copy(), proj.qdd.copy()
-            maps = self._update_partition()
+            self.T = self.last_T
+            if self._degraded():
+                maps = self._repartition(self.q, self.T)
+                if maps is not None:
+                    xp, self.P = maps.state(xp), maps.covariance(self.P)
+                    ind = self.ind
+                    self.x = np.concatenate((self.q[ind], self.qd[ind], self.qdd[ind]))
         if self.lag is not None:
-            if maps is None:
-                self.lag.push(self.x, xp, gain_prev, (tag, self.ind))
-            else:
-                # Stored in the new coordinates; the backward pass maps them back.
-                G, G_back = maps
-                self.lag.push(self.x, G @ xp, gain_prev, (tag, self.ind), G_back)
+            # Stored in the partition of the frame; the backward pass maps back.
+            self.lag.push(self.x, xp, gain_prev, (tag, self.ind),
+                          None if maps is None else maps.back)
         return proj
 
-    def _update_partition(self):
-        """
-        Refresh T at the new frame; change the partition if it degrades.
+    def _adopt(self, ind, q, T=None):
+        """Make ``ind`` the partition at the consistent q (T = dq/dz there, if known)."""
+        self.ind = ind
+        self.T = self.sensitivity(q, ind) if T is None else T
+        self._t_size = np.abs(self.T).max()
+        J = self._jacobian(q)
+        dep, rows = self._blocks(ind, J)
+        lu = self._factor(J, dep, rows) if dep.size else None
+        self._rcond0 = self._rcond(lu, J, dep, rows) if lu is not None else 1.0
+        self._q_per = self.process_noise / self._scales(self.T) ** 2
 
-        Returns None, or the maps (G, G_back) of the stacked state from the old
-        independents to the new ones and back (the tangent maps, velocity-exact).
+    def _repartition(self, q, T_old):
         """
-        T = self.sensitivity(self.q, self.ind)
-        if np.abs(T).max() <= _REPARTITION_GROWTH * max(self._t_size, 1.0):
-            self.T = T
-            return None
-        new = partition(self._jacobian(self.q), self.model.angle_index,
-                        self.model.driver_index)
+        A fresh partition at the consistent q, or None where it is the present one.
+
+        Returns the `_Change` that maps stacked states (z, zdot, zddot) and covariances
+        from the old independents to the new ones (the tangent map T_old[new] about q,
+        exact for velocities) and differences back (T_new[old]).
+        """
+        new = partition(self._jacobian(q), self.model.angle_index, self.model.driver_index)
         if np.array_equal(new, self.ind):
-            self.T, self._t_size = T, np.abs(T).max()
+            self._adopt(self.ind, q, T_old)     # still the best columns: a new reference
             return None
-        T_new = self.sensitivity(self.q, new)
-        G = np.kron(np.eye(3), T[new])                 # dz_new = T_old[new] dz_old
-        G_back = np.kron(np.eye(3), T_new[self.ind])   # dz_old = T_new[old] dz_new
-        self.x = np.concatenate((self.q[new], self.qd[new], self.qdd[new]))
-        self.P = G @ self.P @ G.T
-        self.ind, self.T, self._t_size = new, T_new, np.abs(T_new).max()
-        self._q_per = self.process_noise / self._scales(T_new) ** 2
+        old = self.ind
+        T_new = self.sensitivity(q, new)
+        change = _Change(np.kron(np.eye(3), T_old[new]), np.kron(np.eye(3), T_new[old]),
+                         q[old], q[new])
+        self._adopt(new, q, T_new)
         self.repartitions += 1
-        return G, G_back
+        return change
+
+    def _degraded(self):
+        """Whether the partition has degraded since it was chosen (|T| or conditioning)."""
+        return (np.abs(self.T).max() > _REPARTITION_GROWTH * max(self._t_size, 1.0)
+                or self.last_rcond < _CONDITION_DROP * self._rcond0)
 
     def solve_state(self, x, ind, q_start):
         """`solve` for a stacked state (z, zdot, zddot) in the independents ``ind``."""
         k = ind.size
         return self.solve(x[:k], x[k:2 * k], x[2 * k:], q_start, ind)
+
+
+class _Change:
+    """A change of independent coordinates at one consistent configuration."""
+
+    def __init__(self, G, back, z_old, z_new):
+        self.G, self.back = G, back
+        self._ref_old = np.concatenate((z_old, np.zeros(2 * z_old.size)))
+        self._ref_new = np.concatenate((z_new, np.zeros(2 * z_new.size)))
+
+    def state(self, x):
+        """A stacked state in the new coordinates (positions about the configuration)."""
+        return self.G @ (x - self._ref_old) + self._ref_new
+
+    def covariance(self, P):
+        return self.G @ P @ self.G.T

@@ -70,7 +70,7 @@ SPEC = {
                                      "cut-off is about (q / (r h))^(1/6) / (2 pi) Hz; 'auto' as "
                                      "kalman.measurement_noise"),
     'tuning.frames': (100, "frames held at the start of a stream (and after a restart of the "
-                           "tuning) to choose the 'auto' values, then processed; >= 10"),
+                           "tuning) to choose the 'auto' values, then processed; >= 30"),
     'outliers.threshold': (0.0, 'm; > 0: a marker farther than this from the consistent model '
                                 'is down-weighted (weight (threshold / distance)^2, 0 beyond 3 '
                                 'thresholds) and the '
@@ -82,6 +82,10 @@ SPEC = {
     'qos_depth': (100, 'queue depth of the subscription and the publishers, >= 1'),
     'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
 }
+# The fewest frames 'auto' can tune on: the residual analysis needs 20 samples
+# (kc_ros.tuning.MIN_SAMPLES) and the EKF likelihood as many after its 10-frame burn-in.
+MIN_TUNING_FRAMES = 30
+_INT_MIN = {'tuning.frames': MIN_TUNING_FRAMES}
 _INTS = ('projection.max_iterations', 'qos_depth', 'outliers.iterations', 'tuning.frames')
 _NON_NEGATIVE_INTS = ('calibration.frames', 'smoother.lag_frames')
 AUTO = ('smoother.cutoff_hz', 'kalman.measurement_noise', 'kalman.process_noise')
@@ -158,7 +162,7 @@ def validate(values, source='<parameters>'):
                 or not math.isfinite(value):
             raise ParamError(f'{source}: {name}: must be a finite number, got {value!r}')
         if name in _INTS or name in _NON_NEGATIVE_INTS:
-            low = 1 if name in _INTS else 0
+            low = _INT_MIN.get(name, 1 if name in _INTS else 0)
             if int(value) != value or value < low:
                 raise ParamError(f'{source}: {name}: must be an integer >= {low}, '
                                  f'got {value!r}')
@@ -178,9 +182,6 @@ def validate(values, source='<parameters>'):
     for name in ('kalman.measurement_noise', 'kalman.process_noise'):
         if out[name] != 'auto' and out[name] <= 0:
             raise ParamError(f"{source}: {name}: must be > 0 or 'auto', got {out[name]!r}")
-    if out['tuning.frames'] < 10:
-        raise ParamError(f'{source}: tuning.frames: must be an integer >= 10, '
-                         f'got {out["tuning.frames"]!r}')
     cutoff = out['smoother.cutoff_hz']
     if cutoff != 'auto' and cutoff < 0:
         raise ParamError(f"{source}: smoother.cutoff_hz: must be >= 0 (0 = use gamma and beta) "

@@ -90,6 +90,11 @@ class Estimate:
     tag: object = None
 
 
+# Innovation gate of the EKF without an outlier threshold (see Pipeline._gate), in
+# standard deviations: a marker is down-weighted beyond it and skipped beyond three times.
+_EKF_GATE = 6.0
+
+
 def outlier_factors(r, c, seen):
     """
     Weight factors of markers at distances r from the model: (c / r)^2 beyond c, 0 beyond 3 c.
@@ -216,6 +221,7 @@ class Pipeline:
         self._count = 0
         self._emitted = -1
         self._late_drops = []
+        self.ekf_restarts = 0   # EKF frames that found no consistent update and restarted
         self._tuned_now = not self.auto
         if self.projector is not None:
             self._make_filters()
@@ -559,12 +565,17 @@ class Pipeline:
                 else np.clip(frame.weights, 0.0, None)
             factors = np.where(frame.seen, factors, 0.0)
             weights = frame.weights
-            if self.outlier_threshold > 0:
-                down = self._gate(frame, factors)
-                if down is not None:
-                    factors = factors * down
-                    weights = down if weights is None else weights * down
+            down = self._gate(frame, factors)
+            if down is not None:
+                factors = factors * down
+                weights = down if weights is None else weights * down
             proj = ekf.step(frame.h, frame.X, factors, tag=frame)
+            if not proj.converged:
+                # Lost (no consistent configuration near the update): start again from
+                # this frame's markers, as after a gap.
+                self.ekf_restarts += 1
+                frame.restart = True
+                return self._advance_ekf(frame)
             q, qd, qdd = proj.q, proj.qd, proj.qdd
             unknown = self._ekf_unknown()
         frame.weights = weights
@@ -576,10 +587,23 @@ class Pipeline:
         return [] if got is None else [self._smoothed_estimate(got[0], got[1][0])]
 
     def _gate(self, frame, factors):
-        """Outlier factors from the innovation, widened by the prediction's uncertainty."""
+        """
+        Outlier factors from the innovation, widened by the prediction's uncertainty.
+
+        With ``outliers.threshold`` 0 the gate only catches gross errors (a mislabelled or
+        ghost marker): half the model's length scale beyond _EKF_GATE standard deviations
+        of the marker's innovation. A tighter, purely statistical gate would lock out a
+        marker the filter lags behind (fast motion under a low process noise) for good.
+        """
         h = frame.t - self._t
-        pred = self.ekf.prediction(h)[:self._marker_cols].reshape(frame.X.shape)
-        c = self.outlier_threshold + 3.0 * self.ekf.predicted_marker_sd(h)
+        ekf = self.ekf
+        pred = ekf.prediction(h)[:self._marker_cols].reshape(frame.X.shape)
+        sd = ekf.predicted_marker_sd(h)
+        if self.outlier_threshold > 0:
+            c = self.outlier_threshold + 3.0 * sd
+        else:
+            c = (_EKF_GATE * np.sqrt(sd ** 2 + self.model.dimension * ekf.r)
+                 + 0.5 * self.model.length_scale)
         r = np.linalg.norm(frame.X - pred, axis=1)
         seen = factors > 0
         new = outlier_factors(r, c, seen)
@@ -592,7 +616,7 @@ class Pipeline:
         ekf = self.ekf
         k = ekf.ind.size
         Tp = ekf.T[:self._n_pc]
-        var = np.einsum('ij,jk,ik->i', Tp, ekf.P[:k, :k], Tp).reshape(self.model.n_points, -1)
+        var = ((Tp @ ekf.P[:k, :k]) * Tp).sum(axis=1).reshape(self.model.n_points, -1)
         limit = 10.0 * np.sqrt(ekf.r)
         bad = np.sqrt(np.maximum(var.sum(axis=1), 0.0)) > limit
         return bad if bad.any() else None

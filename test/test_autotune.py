@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 
 from kc_ros.benchmark import GAUSSIAN_SIGMA, make_fourbar_trial
+from kc_ros.ekf import _BURN_IN
 from kc_ros.errors import ParamError
 from kc_ros.model import load_model
-from kc_ros.params import AUTO, load_params
+from kc_ros.params import AUTO, MIN_TUNING_FRAMES, load_params
 from kc_ros.pipeline import Pipeline
+from kc_ros.tuning import MIN_SAMPLES
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 H = 0.01
@@ -118,15 +120,12 @@ def test_ekf_auto_finds_the_marker_noise(fourbar, seed):
     np.testing.assert_array_equal(np.array([e.qd for e in estimates]), b.qd)
 
 
-@pytest.mark.xfail(reason="tuning.frames accepts 10 to 19, but the residual analysis needs 20 "
-                          "finite samples (kc_ros.tuning.MIN_SAMPLES) and the likelihood "
-                          "counts no innovation before 10 frames (ekf._BURN_IN): every grid "
-                          "point scores -inf and the first one (the 1e-3 L noise floor, "
-                          "0.008 m) is chosen silently", strict=True)
 def test_ekf_auto_with_the_fewest_tuning_frames_allowed(fourbar):
     truth, markers = make_fourbar_trial('gaussian', 0)
-    pipe = Pipeline(fourbar, params({'method': 'ekf', 'tuning.frames': 10}))
+    assert MIN_TUNING_FRAMES >= MIN_SAMPLES + _BURN_IN
+    pipe = Pipeline(fourbar, params({'method': 'ekf', 'tuning.frames': MIN_TUNING_FRAMES}))
     pipe.run(truth.t, planar(markers))
+    assert np.isfinite(pipe.tuned['likelihood'])
     assert GAUSSIAN_SIGMA / 3.0 < pipe.tuned['kalman.measurement_noise'] \
         < 3.0 * GAUSSIAN_SIGMA
 
@@ -155,22 +154,15 @@ def test_auto_is_refused_elsewhere(name):
         params({name: 'auto'})
 
 
-def test_tuning_frames_must_be_at_least_ten():
-    assert params({'tuning.frames': 10})['tuning.frames'] == 10
+@pytest.mark.parametrize('low', [29, 10, 0, -3])
+def test_tuning_frames_must_be_at_least_thirty(low):
+    assert params({'tuning.frames': 30})['tuning.frames'] == 30
     assert params()['tuning.frames'] == 100
-    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer >= 10, '
-                                                   'got 9')):
-        params({'tuning.frames': 9})
+    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer >= 30, '
+                                                   f'got {low}')):
+        params({'tuning.frames': low})
     with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer')):
-        params({'tuning.frames': 20.5})
-
-
-@pytest.mark.xfail(reason="tuning.frames 0 (or a negative value) is refused with 'must be an "
-                          "integer >= 1', though the bound is 10", strict=True)
-def test_tuning_frames_zero_is_told_the_real_bound():
-    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer >= 10, '
-                                                   'got 0')):
-        params({'tuning.frames': 0})
+        params({'tuning.frames': 30.5})
 
 
 @pytest.mark.parametrize('value', [-1, -5, 2.5])

@@ -22,7 +22,7 @@ from kc_ros.kalman import process_noise_from_cutoff
 from kc_ros.metrics import eta
 from kc_ros.model import load_model
 from kc_ros.params import load_params
-from kc_ros.pipeline import MEASURED, Pipeline, RECONSTRUCTED
+from kc_ros.pipeline import MEASURED, Pipeline, RECONSTRUCTED, UNRECOVERABLE
 from kc_ros.projector import angle_function
 from kc_ros.synthetic import chain_model, chain_motion, chain_trial
 
@@ -222,13 +222,6 @@ def test_ekf_on_the_3d_chain_beats_kcp_newmark(chain):
     assert e_ekf < 0.6 * e_kcp, (e_ekf, e_kcp)
 
 
-@pytest.mark.xfail(reason='ModelEKF keeps a partition until |T| has grown 10-fold '
-                          '(_REPARTITION_GROWTH); the penalty projection that solves the '
-                          'dependents (weight on the independents only) converges linearly, '
-                          'slower as the dependent block degrades: on the 4-body chain its '
-                          'iterations climb 7 -> 50 (projection.max_iterations) and frame 79 '
-                          'comes out unconverged with |Phi| = 2.7e-7 m^2 (1e-6 of L^2), just '
-                          'before the repartition', strict=True)
 def test_ekf_converges_on_every_frame_of_a_smaller_chain():
     model = chain_model(n_bodies=4)
     t, markers = chain_trial(duration=1.0, n_bodies=4)
@@ -238,6 +231,9 @@ def test_ekf_converges_on_every_frame_of_a_smaller_chain():
                                    'kalman.process_noise': jerk})).run(t, markers)
     assert traj.converged.all(), np.flatnonzero(~traj.converged)
     assert_consistent(model, traj)
+    # Newton on the dependents from the first-order update: 2-3 factorisations a frame
+    # (measured: at most 6 iterations, counting the final one)
+    assert traj.iterations.max() <= 8, traj.iterations.max()
 
 
 # -- lag and zero lag ----------------------------------------------------------------------
@@ -344,3 +340,38 @@ def test_step_refuses_a_lag_or_an_auto_value(fourbar, overrides, zero_lag):
         pipe.step(truth.t[0], planar(markers)[0])
     # the refusal leaves the stream untouched: push still takes the first frame
     assert pipe.push(truth.t[0], planar(markers)[0]) == []
+
+
+# -- measured gait trials (../shared/data) ------------------------------------------------
+DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
+MEASURED_TRIALS = [('c3d_sample01_clusters_calibrated.yaml', 'c3dorg_Sample01_Eb015pr.c3d'),
+                   ('gait2392_lower_calibrated.yaml', 'opensim_gait2392_subject01_walk1.trc')]
+
+
+@pytest.mark.parametrize('model_file, walk', MEASURED_TRIALS)
+def test_ekf_follows_a_measured_walk_consistently(model_file, walk):
+    if not (DATA / walk).is_file():
+        pytest.skip(f'no measured data at {DATA / walk} (../shared/data next to the project)')
+    if walk.endswith('.c3d'):
+        pytest.importorskip('ezc3d', reason='reading C3D needs ezc3d')
+    from kc_ros.mocap_files import read_mocap
+    model = load_model(CONFIG / model_file)
+    trial = read_mocap(DATA / walk).select(model.marker_names)
+    pipe = Pipeline(model, params({'method': 'ekf'}))          # 'auto' noise levels
+    traj = pipe.run(trial.t, trial.markers)
+    assert len(traj.t) == trial.n_frames and not traj.dropped
+    assert traj.converged.all(), np.flatnonzero(~traj.converged)
+    # measured: no restart on either; the c3d walk needs the projected update on 3 frames
+    assert pipe.ekf_restarts == 0
+    # NaN only for points reported unrecoverable (the c3d's LFT1, unseen in its first
+    # frames while the filter is still uncertain: 13 frames)
+    lost = traj.point_status == UNRECOVERABLE
+    assert np.isfinite(traj.points[~lost]).all() and np.isnan(traj.points[lost]).all()
+    assert lost.any(axis=1).sum() <= 0.05 * len(traj.t)
+    ok = np.isfinite(traj.q).all(axis=1)
+    r = residuals(model, traj.q[ok], traj.qd[ok], traj.qdd[ok])
+    assert r.max(axis=0).max() <= CONSISTENT, r.max(axis=0)
+    # the markers stay near the model (centimetres: skin and soft-tissue motion)
+    seen = traj.point_status[:, :model.n_markers] == MEASURED
+    gap = np.linalg.norm(traj.points[:, :model.n_markers] - trial.markers, axis=2)
+    assert np.sqrt(np.mean(gap[seen] ** 2)) < 0.02
