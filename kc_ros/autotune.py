@@ -1,10 +1,15 @@
 """
 The 'auto' parameter values, chosen from the first frames of a stream.
 
-* ``smoother.cutoff_hz: auto``: Winter's residual analysis of the raw marker
-  coordinates (`kc_ros.tuning.residual_analysis`) gives the cut-off; with
-  ``smoother.damping`` it maps to (gamma, beta) for each step size (the
-  paper's stated future work: choosing gamma and beta from the data).
+* ``smoother.cutoff_hz: auto`` (the paper's stated future work: choosing gamma
+  and beta from the data): the cut-off and damping ratio of a grid whose
+  consistent output (Newmark + the projection, run on the held frames) best
+  predicts the raw markers PREDICTION_HORIZON_S ahead, a cross-validation
+  (`_best_prediction`); they map to (gamma, beta) for each step size.
+  Winter's residual analysis (`kc_ros.tuning.residual_analysis`) is reported
+  beside it: it finds the best zero-lag cut-off, which is too high for a
+  causal filter under heavy noise (its lag costs more than the noise it
+  passes).
 * ``kalman.*: auto`` with ``method: ekf``: maximum likelihood of the filter's
   innovations over a small grid of noise levels and cut-offs (the classical
   choice for an unknown noise model: the innovations of the right model are
@@ -33,6 +38,14 @@ NOISE_FACTORS = (1.0, 3.0, 10.0)
 CUTOFFS_HZ = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 # Highest cut-off used, as a fraction of the sampling rate (below Nyquist with margin).
 MAX_CUTOFF_RATIO = 0.4
+# Grid of the Newmark search (the cut-off and damping ratio of smoother.cutoff_hz: auto),
+# and how far ahead its output predicts the markers, seconds; the first frames of a
+# trial are not scored (the filter starts from rest).
+SMOOTHER_CUTOFFS_HZ = (0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 13.0, 16.0,
+                       20.0, 30.0)
+SMOOTHER_DAMPINGS = (0.5, 0.707, 1.0)
+PREDICTION_HORIZON_S = 0.03
+_PREDICTION_BURN_IN = 10
 
 
 def _marker_columns(model, held):
@@ -82,9 +95,10 @@ def choose(model, params, auto, held, make_pipeline):
     out['residual_cutoff_hz'], out['residual_noise'] = cutoff, noise
     noise = max(noise, NOISE_FLOOR * model.length_scale)
     if 'smoother.cutoff_hz' in auto:
-        gamma, beta = newmark_from_cutoff(cutoff, params['smoother.damping'], h)
-        out.update({'smoother.cutoff_hz': cutoff, 'smoother.gamma': gamma,
-                    'smoother.beta': beta})
+        fc, damping, out['prediction_error'] = _best_prediction(held, h, make_pipeline)
+        gamma, beta = newmark_from_cutoff(fc, damping, h)
+        out.update({'smoother.cutoff_hz': fc, 'smoother.damping': damping,
+                    'smoother.gamma': gamma, 'smoother.beta': beta})
     if not any(n.startswith('kalman.') for n in auto):
         return out
     given_sd = None if 'kalman.measurement_noise' in auto else \
@@ -101,6 +115,69 @@ def choose(model, params, auto, held, make_pipeline):
     out['kalman.measurement_noise'], out['kalman.process_noise'] = sd, jerk
     out['kalman.cutoff_hz'] = cutoff_from_process_noise(jerk ** 2, sd, h)
     return out
+
+
+def prediction_horizon(h):
+    """Frames ahead of the prediction score: about PREDICTION_HORIZON_S seconds, >= 1."""
+    return max(1, int(round(PREDICTION_HORIZON_S / h)))
+
+
+def prediction_error(estimates, held, ahead):
+    """
+    Mean squared error of predicting the raw markers ``ahead`` frames on (m^2).
+
+    Each consistent frame n predicts its markers at frame n + ahead as
+    p + s v + s^2 a / 2, s = t[n + ahead] - t[n]; the pairs where the marker is seen
+    (finite, weight > 0) are scored, the largest 1 % left out (glitches).
+    """
+    errors = []
+    for k in range(_PREDICTION_BURN_IN, len(estimates) - ahead):
+        e, (t1, m1, w1, _) = estimates[k], held[k + ahead]
+        s = t1 - e.t
+        n = m1.shape[0]
+        dim = m1.shape[1] if m1.shape[1] < 3 else 3
+        pred = (e.points[:n, :dim] + s * e.point_velocities[:n, :dim]
+                + 0.5 * s * s * e.point_accelerations[:n, :dim])
+        d = np.sum((np.asarray(m1, float)[:, :dim] - pred) ** 2, axis=1)
+        ok = np.isfinite(d)
+        if w1 is not None:
+            ok &= np.asarray(w1, float) > 0
+        errors.append(d[ok])
+    errors = np.concatenate(errors) if errors else np.array([])
+    if errors.size < 10:
+        return np.inf
+    errors = np.sort(errors)[:int(math.ceil(0.99 * errors.size))]
+    return float(np.mean(errors))
+
+
+def _best_prediction(held, h, make_pipeline):
+    """
+    The (cut-off, damping) of the grid whose consistent output best predicts the markers.
+
+    A cross-validation: the raw marker ``ahead`` frames on carries noise independent of
+    the estimate at frame n, so its expected squared error is the noise variance plus the
+    error of predicting the true marker from the estimate's position, velocity and
+    acceleration, which is what the choice should make small.
+    """
+    ahead = prediction_horizon(h)
+    best = None
+    for fc in SMOOTHER_CUTOFFS_HZ:
+        if fc > MAX_CUTOFF_RATIO / h:
+            continue
+        for damping in SMOOTHER_DAMPINGS:
+            pipe = make_pipeline({'smoother.cutoff_hz': fc, 'smoother.damping': damping})
+            estimates = []
+            for t, m, w, _ in held:
+                try:
+                    estimates += pipe.push(t, m, w)
+                except FrameError:
+                    continue
+            if len(estimates) != len(held):     # a frame dropped: not comparable
+                continue
+            score = prediction_error(estimates, held, ahead)
+            if best is None or score < best[2]:
+                best = (fc, damping, score)
+    return best if best is not None else (6.0, 0.707, np.inf)
 
 
 def _max_likelihood(held, h, noise, given_sd, given_jerk, make_pipeline):

@@ -36,7 +36,7 @@ import numpy as np
 
 from kc_ros.metrics import effective_lag, eta
 from kc_ros.model import model_from_dict
-from kc_ros.params import load_params
+from kc_ros.params import AUTO, load_params
 from kc_ros.pipeline import Pipeline
 
 DOF_NAMES = ('pelvis_tx', 'pelvis_ty', 'pelvis_tilt', 'hip', 'knee')
@@ -529,9 +529,20 @@ def _score(label, t, truth, keep, q, qd, qdd, seconds):
 
 
 def _run_kc(model, t, markers, overrides, repeats=1):
-    """Joint coordinates of a kc_ros run, aligned with `t` (NaN on dropped frames)."""
+    """
+    Joint coordinates of a kc_ros run, aligned with `t` (NaN on dropped frames).
+
+    The time is that of the run with any 'auto' values fixed at what the first run chose
+    (the same estimates; the one-off search on the first frames is not a per-frame cost).
+    """
     pipe = Pipeline(model, load_params(None, overrides))
     pipe.warm_up()
+    traj = pipe.run(t, markers)
+    fixed = dict(overrides)
+    fixed.update({k: v for k, v in pipe.tuned.items() if k in AUTO})
+    if fixed != overrides:
+        pipe = Pipeline(model, load_params(None, fixed))
+        pipe.warm_up()
     seconds = math.inf
     for _ in range(max(1, int(repeats))):     # `run` resets the stream: same result
         start = time.perf_counter()

@@ -732,6 +732,7 @@ class Pipeline:
         self.tuned = choose(self.model, self.params, self.auto, held, make)
         if 'smoother.cutoff_hz' in self.tuned:
             self.smoother.cutoff_hz = self.tuned['smoother.cutoff_hz']
+            self.smoother.damping = self.tuned['smoother.damping']
             self.smoother._h_map = None
         for name in ('kalman.measurement_noise', 'kalman.process_noise'):
             if name in self.tuned:

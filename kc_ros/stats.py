@@ -96,4 +96,11 @@ def tuning_report(pipeline):
             f'holding frames ({pipeline.held} of {pipeline.tuning_frames})')
     for key, value in pipeline.tuned.items():
         out[f'auto.{key}'] = f'{value:.6g}' if isinstance(value, float) else str(value)
+    ekf = pipeline.ekf
+    if ekf is not None:
+        # How often the filter changed its independent coordinates, had to project its
+        # update, or lost the model and restarted from the markers.
+        out['ekf.repartitions'] = str(ekf.repartitions)
+        out['ekf.projected_updates'] = str(ekf.nearest_frames)
+        out['ekf.restarts'] = str(pipeline.ekf_restarts)
     return out

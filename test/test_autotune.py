@@ -68,17 +68,41 @@ def test_cutoff_auto_on_the_gaussian_fourbar(fourbar, seed):
     truth, markers = make_fourbar_trial('gaussian', seed)
     pipe = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'}))
     pipe.run(truth.t, planar(markers))
-    # measured over seeds 0-9 (100 frames of a 1 Hz crank, sigma 0.1 m): 2.24 to 4.12 Hz,
-    # seed 0: 2.82 Hz; the residual analysis's noise level 0.085 to 0.107 m
-    assert 2.0 < pipe.tuned['smoother.cutoff_hz'] < 4.5
+    # measured over seeds 0-4 (100 frames of a 1 Hz crank, sigma 0.1 m): 1 Hz, damping 1,
+    # the best of the grid by the truth too; the residual analysis says 2.2 to 4.1 Hz
+    # (the best zero-lag cut-off) and finds the noise level 0.085 to 0.107 m
+    assert 0.7 <= pipe.tuned['smoother.cutoff_hz'] <= 1.5
+    assert pipe.tuned['smoother.damping'] == 1.0
+    assert 2.0 < pipe.tuned['residual_cutoff_hz'] < 4.5
     assert pipe.tuned['residual_noise'] == pytest.approx(GAUSSIAN_SIGMA, rel=0.2)
+    assert np.isfinite(pipe.tuned['prediction_error'])
+
+
+@pytest.mark.parametrize('pattern', ['gaussian', 'sinusoidal', 'nonstationary'])
+def test_cutoff_auto_is_near_the_grid_oracle(fourbar, pattern):
+    from kc_ros.comparison import _scores, grid_oracle, PAPER
+    truth, markers = make_fourbar_trial(pattern, 0)
+    m = planar(markers)
+    auto = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'})).run(truth.t, m)
+    paper = Pipeline(fourbar, params(PAPER)).run(truth.t, m)
+    states = (truth.q, truth.qd, truth.qdd)
+    got = _scores(states, (auto.q, auto.qd, auto.qdd), truth.t)
+    ref = _scores(states, (paper.q, paper.qd, paper.qdd), truth.t)
+    best = grid_oracle(fourbar, truth, m)          # the same grid, searched with the truth
+    # measured (qd, qdd, seed 0): gaussian 14.09/52.87 (the oracle's own choice, 1 Hz and
+    # damping 1, on both), sinusoidal 10.06/42.21 (oracle 10.06/40.73), nonstationary
+    # 2.95/19.95 (oracle 2.85/18.97)
+    for i in (1, 2):
+        assert got[i] <= 1.1 * ref[i], (i, got[i], ref[i])
+        assert got[i] <= 1.15 * best[i][0], (i, got[i], best[i][:3])
 
 
 def test_cutoff_auto_is_the_chosen_cutoff_given_as_a_number(fourbar):
     truth, markers = make_fourbar_trial('gaussian', 0)
     auto = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'}))
     a = auto.run(truth.t, planar(markers))
-    fixed = Pipeline(fourbar, params({'smoother.cutoff_hz': auto.tuned['smoother.cutoff_hz']}))
+    fixed = Pipeline(fourbar, params({'smoother.cutoff_hz': auto.tuned['smoother.cutoff_hz'],
+                                      'smoother.damping': auto.tuned['smoother.damping']}))
     assert fixed.immediate
     b = fixed.run(truth.t, planar(markers))
     for field in ('t', 'q', 'qd', 'qdd'):

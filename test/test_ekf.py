@@ -375,3 +375,16 @@ def test_ekf_follows_a_measured_walk_consistently(model_file, walk):
     seen = traj.point_status[:, :model.n_markers] == MEASURED
     gap = np.linalg.norm(traj.points[:, :model.n_markers] - trial.markers, axis=2)
     assert np.sqrt(np.mean(gap[seen] ** 2)) < 0.02
+
+
+def test_diagnostics_report_the_filter_events(fourbar):
+    from kc_ros.stats import tuning_report
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    pipe = Pipeline(fourbar, params(EKF))
+    pipe.run(truth.t, planar(markers))
+    report = tuning_report(pipe)
+    assert report['lag_frames'] == '0'
+    assert report['ekf.repartitions'] == str(pipe.ekf.repartitions) == '0'   # the crank
+    assert report['ekf.projected_updates'] == str(pipe.ekf.nearest_frames)
+    assert report['ekf.restarts'] == str(pipe.ekf_restarts) == '0'
+    assert 'ekf.restarts' not in tuning_report(Pipeline(fourbar, params()))
