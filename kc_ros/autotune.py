@@ -160,11 +160,11 @@ def _best_prediction(held, h, make_pipeline):
     acceleration, which is what the choice should make small.
     """
     ahead = prediction_horizon(h)
-    best = None
-    for fc in SMOOTHER_CUTOFFS_HZ:
-        if fc > MAX_CUTOFF_RATIO / h:
-            continue
-        for damping in SMOOTHER_DAMPINGS:
+    cutoffs = [fc for fc in SMOOTHER_CUTOFFS_HZ if fc <= MAX_CUTOFF_RATIO / h]
+    scores = {}
+
+    def score(fc, damping):
+        if (fc, damping) not in scores:
             pipe = make_pipeline({'smoother.cutoff_hz': fc, 'smoother.damping': damping})
             estimates = []
             for t, m, w, _ in held:
@@ -172,12 +172,21 @@ def _best_prediction(held, h, make_pipeline):
                     estimates += pipe.push(t, m, w)
                 except FrameError:
                     continue
-            if len(estimates) != len(held):     # a frame dropped: not comparable
-                continue
-            score = prediction_error(estimates, held, ahead)
-            if best is None or score < best[2]:
-                best = (fc, damping, score)
-    return best if best is not None else (6.0, 0.707, np.inf)
+            # a frame dropped makes the run not comparable
+            scores[fc, damping] = prediction_error(estimates, held, ahead) \
+                if len(estimates) == len(held) else np.inf
+        return scores[fc, damping]
+
+    # Coarse to fine: every cut-off at the highest damping, then every damping at the best
+    # cut-off and its two neighbours (22 runs where the full grid has 42).
+    if not cutoffs:
+        return 6.0, 0.707, np.inf
+    first = min(range(len(cutoffs)), key=lambda i: score(cutoffs[i], SMOOTHER_DAMPINGS[-1]))
+    for i in range(max(first - 1, 0), min(first + 2, len(cutoffs))):
+        for damping in SMOOTHER_DAMPINGS:
+            score(cutoffs[i], damping)
+    (fc, damping), best = min(scores.items(), key=lambda kv: kv[1])
+    return fc, damping, best
 
 
 def _max_likelihood(held, h, noise, given_sd, given_jerk, make_pipeline):

@@ -20,90 +20,25 @@ unmeasured point, an angle whose points are not all seen) get weight 0: the
 constraints fill them, the smoother is fed with their warm-start prediction
 and its state is then overwritten with the consistent values, so a marker that
 reappears continues smoothly.
+
+The EKF (``method: ekf``), the Kalman smoother of a lag, their fixed-lag and
+whole-trial outputs and the 'auto' values are in `kc_ros.filtering`; the
+records returned in `kc_ros.estimates`.
 """
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 import math
 
 import numpy as np
 
-from kc_ros.autotune import choose, DEFAULT_NOISE
-from kc_ros.ekf import ModelEKF
 from kc_ros.errors import FrameError, KcError, ModelError, ParamError
-from kc_ros.kalman import CoordinateKalman
+from kc_ros.estimates import (DOWNWEIGHTED, Estimate, MEASURED, RECONSTRUCTED,  # noqa: F401
+                              SOLVED, Trajectory, UNRECOVERABLE)
+from kc_ros.filtering import FilterPaths, outlier_factors  # noqa: F401
 from kc_ros.model import calibrate, fill_from_shapes, point_table
 from kc_ros.params import AUTO, load_params
 from kc_ros.projector import angle_function, Projector
 from kc_ros.smoother import NewmarkSmoother
-
-# Per-point status in `Estimate.point_status`.
-MEASURED = 0        # a marker seen in this frame
-RECONSTRUCTED = 1   # a marker missing in this frame, filled by the constraints
-SOLVED = 2          # an unmeasured point (joint centre), solved from the constraints
-UNRECOVERABLE = 3   # missing and not determined by the constraints: outputs are NaN
-DOWNWEIGHTED = 4    # a marker whose weight was reduced as an outlier in this frame
-STATUS_NAMES = ('measured', 'reconstructed', 'solved', 'unrecoverable', 'downweighted')
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """
-    Consistent kinematics of one frame.
-
-    Attributes
-    ----------
-    t : float
-        Frame time, seconds.
-    q, qd, qdd : ndarray, shape (n_coords,)
-        Coordinates, velocities, accelerations in ``model.coordinate_names`` order
-        (metres, radians and their time derivatives).
-    points, point_velocities, point_accelerations : ndarray, shape (n_points, 3)
-        Markers then unmeasured points (z = 0 in 2D); NaN where unrecoverable.
-    residual : float
-        ||Phi(q)|| after projection.
-    velocity_residual, acceleration_residual : float
-        ||Phi_q qd|| and ||Phi_q qdd + Phidot_q qd||.
-    iterations : int
-        Position iterations of the projection.
-    converged : bool
-    point_status : ndarray of int8, shape (n_points,)
-        MEASURED, RECONSTRUCTED, SOLVED, UNRECOVERABLE or DOWNWEIGHTED.
-    restarted : bool
-        The smoother (re)started at this frame (first frame, or after a long gap).
-
-    """
-
-    t: float
-    q: np.ndarray
-    qd: np.ndarray
-    qdd: np.ndarray
-    points: np.ndarray
-    point_velocities: np.ndarray
-    point_accelerations: np.ndarray
-    residual: float
-    velocity_residual: float
-    acceleration_residual: float
-    iterations: int
-    converged: bool
-    point_status: np.ndarray
-    restarted: bool
-    tag: object = None
-
-
-# Innovation gate of the EKF without an outlier threshold (see Pipeline._gate), in
-# standard deviations: a marker is down-weighted beyond it and skipped beyond three times.
-_EKF_GATE = 6.0
-
-
-def outlier_factors(r, c, seen):
-    """
-    Weight factors of markers at distances r from the model: (c / r)^2 beyond c, 0 beyond 3 c.
-
-    Markers not seen keep 1 (they carry no weight anyway); c may be one threshold or one
-    per marker.
-    """
-    new = np.where(r > c, (c / np.where(r > 0, r, 1.0)) ** 2, 1.0)
-    return np.where(seen & (r <= 3.0 * c), new, np.where(seen, 0.0, 1.0))
 
 
 def _wrap(x):
@@ -121,7 +56,7 @@ class _Frame:
             setattr(self, k, kw.get(k))
 
 
-class Pipeline:
+class Pipeline(FilterPaths):
     """
     The state of one marker stream through smoother and projection.
 
@@ -178,6 +113,7 @@ class Pipeline:
         p = self.params
         self.model = model
         self.calibration_spread = None
+        self.ekf = self.kalman = None
         if model.needs_calibration:
             self.projector = None
             return
@@ -192,20 +128,6 @@ class Pipeline:
         self._partners = self._point_partners()
         self._angles = angle_function(model)
         self._make_filters()
-
-    def _make_filters(self):
-        """The EKF or the per-coordinate Kalman smoother, with the current noise values."""
-        self.ekf = self.kalman = None
-        sd, jerk = self._noise['kalman.measurement_noise'], self._noise['kalman.process_noise']
-        if sd is None or jerk is None:
-            sd, jerk = DEFAULT_NOISE        # provisional: replaced when the tuning is done
-        keep = None if self.lag is None else self.lag + 1
-        if self.method == 'ekf':
-            self.ekf = ModelEKF(self.model, self.projector, jerk ** 2, sd,
-                                keep=0 if self.lag == 0 else keep)
-        elif self.kalman_smoother:
-            self.kalman = CoordinateKalman(self.model.n_coords, jerk ** 2, sd, keep=keep)
-            self._kalman_scaled = False
 
     def reset(self):
         """Forget the stream (the model and parameters stay; 'auto' values are chosen again)."""
@@ -495,132 +417,6 @@ class Pipeline:
             proj = replace(proj, q=q, qd=qd, qdd=qdd, converged=False, free=~measured)
         return q, qd, qdd, proj, weights
 
-    # -- per-coordinate Kalman smoother + projection (kcp, kc, raw with a lag) -------------
-    def _advance_kalman(self, frame):
-        kal = self.kalman
-        if not self._kalman_scaled:
-            self._scale_kalman(frame)
-        z = np.where(frame.measured, frame.q_star, np.nan)
-        if frame.restart or kal.x is None:
-            start = self._warm_start(frame)
-            kal.start(np.where(frame.measured, frame.q_star, start), tag=frame)
-        else:
-            kal.step(frame.h, z, tag=frame)
-        got = kal.lag.smooth(self.lag) if self.lag is not None else None
-        return [] if got is None else [self._smoothed_estimate(*got)]
-
-    def _scale_kalman(self, frame):
-        """Angles get the marker noise divided by their vector's length (rad)."""
-        kal, cons = self.kalman, self._cons
-        start = frame.guess if frame.guess is not None else self._first_guess(
-            frame.q_star, frame.seen)
-        sd = np.full(self.model.n_coords, np.sqrt(kal.r[0]))
-        q = np.full(self.model.n_coords, kal.q[0])
-        if self.model.n_angles:
-            P = cons.extended(np.nan_to_num(start))
-            ua, ub = cons.angle_points[:, 0], cons.angle_points[:, 1]
-            r = np.linalg.norm(P[ub] - P[ua], axis=1)
-            r = np.where(np.isfinite(r) & (r > 0), r, self.model.length_scale)
-            sd[self._angle_slice] /= r
-            q[self._angle_slice] /= r ** 2
-        kal.r, kal.q = sd ** 2, q
-        self._kalman_scaled = True
-
-    def _smoothed_estimate(self, x, frame):
-        """Project a smoothed state of a held frame; the stream's output state moves on."""
-        self._emitted = frame.index
-        if self.ekf is not None:
-            proj = self.ekf.solve_state(x, frame.q_out[1], frame.q_out[0])
-            q, qd, qdd = proj.q, proj.qd, proj.qdd
-            return self._estimate(frame, q, qd, qdd, proj, frame.weights,
-                                  frame.q_out[2])
-        n = self.model.n_coords
-        zs, zds, zdds = x[:n], x[n:2 * n], x[2 * n:]
-        q_start = self._warm_start(frame)
-        measured = frame.measured.copy()
-        q_in = np.where(measured, zs, q_start)
-        q, qd, qdd, proj, weights = self._project(frame, q_in, zds, zdds, measured)
-        if self.projector.method == 'raw':
-            self._store(frame.t, np.where(measured, q, q_in), np.where(measured, qd, 0.0),
-                        np.where(measured, qdd, 0.0))
-        else:
-            self._store(frame.t, q, qd, qdd)
-        return self._estimate(frame, q, qd, qdd, proj, weights)
-
-    # -- EKF on the independent coordinates -------------------------------------------
-    def _advance_ekf(self, frame):
-        ekf = self.ekf
-        if frame.restart or ekf.ind is None:
-            # A (re)start: the first frame projected as by KCP, at rest.
-            q_start = self._warm_start(frame)
-            measured = frame.measured.copy()
-            q_in = np.where(measured, frame.q_star, q_start)
-            zeros = np.zeros_like(q_in)
-            q, qd, qdd, proj, weights = self._project(frame, q_in, zeros, zeros, measured)
-            frame.q_out = (q.copy(), None, None)
-            ekf.start(q, tag=frame)
-            unknown = None
-        else:
-            factors = np.ones(self.model.n_markers) if frame.weights is None \
-                else np.clip(frame.weights, 0.0, None)
-            factors = np.where(frame.seen, factors, 0.0)
-            weights = frame.weights
-            down = self._gate(frame, factors)
-            if down is not None:
-                factors = factors * down
-                weights = down if weights is None else weights * down
-            proj = ekf.step(frame.h, frame.X, factors, tag=frame)
-            if not proj.converged:
-                # Lost (no consistent configuration near the update): start again from
-                # this frame's markers, as after a gap.
-                self.ekf_restarts += 1
-                frame.restart = True
-                return self._advance_ekf(frame)
-            q, qd, qdd = proj.q, proj.qd, proj.qdd
-            unknown = self._ekf_unknown()
-        frame.weights = weights
-        frame.q_out = (q.copy(), ekf.ind.copy(), unknown)
-        self._store(frame.t, q, qd, qdd)
-        if self.lag == 0:
-            return [self._estimate(frame, q, qd, qdd, proj, weights, unknown)]
-        got = ekf.lag.smooth(self.lag) if self.lag is not None else None
-        return [] if got is None else [self._smoothed_estimate(got[0], got[1][0])]
-
-    def _gate(self, frame, factors):
-        """
-        Outlier factors from the innovation, widened by the prediction's uncertainty.
-
-        With ``outliers.threshold`` 0 the gate only catches gross errors (a mislabelled or
-        ghost marker): half the model's length scale beyond _EKF_GATE standard deviations
-        of the marker's innovation. A tighter, purely statistical gate would lock out a
-        marker the filter lags behind (fast motion under a low process noise) for good.
-        """
-        h = frame.t - self._t
-        ekf = self.ekf
-        pred = ekf.prediction(h)[:self._marker_cols].reshape(frame.X.shape)
-        sd = ekf.predicted_marker_sd(h)
-        if self.outlier_threshold > 0:
-            c = self.outlier_threshold + 3.0 * sd
-        else:
-            c = (_EKF_GATE * np.sqrt(sd ** 2 + self.model.dimension * ekf.r)
-                 + 0.5 * self.model.length_scale)
-        r = np.linalg.norm(frame.X - pred, axis=1)
-        seen = factors > 0
-        new = outlier_factors(r, c, seen)
-        if (new[seen] == 0.0).sum() > 0.5 * seen.sum():
-            return None      # most markers "outliers": the filter is lost, not the markers
-        return None if (new >= 1.0).all() else new
-
-    def _ekf_unknown(self):
-        """Points whose position SD exceeds ten marker noises (long occlusions): NaN."""
-        ekf = self.ekf
-        k = ekf.ind.size
-        Tp = ekf.T[:self._n_pc]
-        var = ((Tp @ ekf.P[:k, :k]) * Tp).sum(axis=1).reshape(self.model.n_points, -1)
-        limit = 10.0 * np.sqrt(ekf.r)
-        bad = np.sqrt(np.maximum(var.sum(axis=1), 0.0)) > limit
-        return bad if bad.any() else None
-
     def _reweight(self, proj, X, seen, q_in, v, a, w):
         """
         Down-weight markers far from the consistent model (iteratively reweighted projection).
@@ -722,23 +518,6 @@ class Pipeline:
                         proj.velocity_residual, proj.acceleration_residual, proj.iterations,
                         proj.converged, status, frame.restart, frame.tag)
 
-    # -- tuning -------------------------------------------------------------------------
-    def _tune(self, held):
-        """Choose the 'auto' values from the held frames (`kc_ros.autotune`)."""
-        def make(overrides):
-            return Pipeline(self.model, self.params.replace(dict(overrides, **{
-                'smoother.lag_frames': 0, 'outliers.threshold': 0.0})))
-
-        self.tuned = choose(self.model, self.params, self.auto, held, make)
-        if 'smoother.cutoff_hz' in self.tuned:
-            self.smoother.cutoff_hz = self.tuned['smoother.cutoff_hz']
-            self.smoother.damping = self.tuned['smoother.damping']
-            self.smoother._h_map = None
-        for name in ('kalman.measurement_noise', 'kalman.process_noise'):
-            if name in self.tuned:
-                self._noise[name] = self.tuned[name]
-        self._make_filters()
-
     # -- a whole trial ------------------------------------------------------------------
     def run(self, t, markers, weights=None):
         """
@@ -767,41 +546,3 @@ class Pipeline:
         estimates += self.flush()
         dropped += [(tag, str(exc)) for tag, exc in self.take_late_drops()]
         return Trajectory.from_estimates(estimates, sorted(dropped))
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """
-    Stacked estimates of a trial (see `Estimate` for the fields).
-
-    Attributes
-    ----------
-    dropped : list of (int, str)
-        Input frame index and reason of every frame that was dropped.
-
-    """
-
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    qdd: np.ndarray
-    points: np.ndarray
-    point_velocities: np.ndarray
-    point_accelerations: np.ndarray
-    residual: np.ndarray
-    velocity_residual: np.ndarray
-    acceleration_residual: np.ndarray
-    iterations: np.ndarray
-    converged: np.ndarray
-    point_status: np.ndarray
-    restarted: np.ndarray
-    dropped: list
-
-    @classmethod
-    def from_estimates(cls, estimates, dropped=()):
-        """Stack a list of `Estimate`."""
-        names = [f for f in cls.__dataclass_fields__ if f not in ('dropped', 'tag')]
-        if not estimates:
-            raise FrameError('no usable frame in the trial')
-        return cls(**{f: np.array([getattr(e, f) for e in estimates]) for f in names},
-                   dropped=list(dropped))

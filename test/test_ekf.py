@@ -388,3 +388,11 @@ def test_diagnostics_report_the_filter_events(fourbar):
     assert report['ekf.projected_updates'] == str(pipe.ekf.nearest_frames)
     assert report['ekf.restarts'] == str(pipe.ekf_restarts) == '0'
     assert 'ekf.restarts' not in tuning_report(Pipeline(fourbar, params()))
+
+
+def test_diagnostics_of_a_pipeline_still_calibrating(fourbar):
+    from kc_ros.stats import tuning_report
+    open_model = fourbar.with_lengths(np.full(fourbar.lengths.shape, np.nan))
+    pipe = Pipeline(open_model, params(EKF, **{'calibration.frames': 10}))
+    assert pipe.projector is None and pipe.ekf is None
+    assert tuning_report(pipe) == {'lag_frames': '0'}

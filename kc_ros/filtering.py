@@ -1,0 +1,193 @@
+"""
+The Kalman paths of the pipeline (`Pipeline` inherits them from `FilterPaths`).
+
+* ``method: ekf``: the EKF on the model's independent coordinates
+  (`kc_ros.ekf.ModelEKF`), its innovation gate, its restarts, and the points its
+  covariance no longer determines;
+* ``smoother.lag_frames`` > 0 with kcp, kc or raw: a per-coordinate Kalman smoother
+  (`kc_ros.kalman.CoordinateKalman`) instead of Newmark, then the projection;
+* the fixed-lag and whole-trial (RTS) outputs of both, and the choice of the 'auto'
+  values on the held frames (`kc_ros.autotune`).
+"""
+
+import numpy as np
+
+from kc_ros.autotune import choose, DEFAULT_NOISE
+from kc_ros.ekf import ModelEKF
+from kc_ros.kalman import CoordinateKalman
+
+# Innovation gate of the EKF without an outlier threshold (see FilterPaths._gate), in
+# standard deviations: a marker is down-weighted beyond it and skipped beyond three times.
+_EKF_GATE = 6.0
+
+
+def outlier_factors(r, c, seen):
+    """
+    Weight factors of markers at distances r from the model: (c / r)^2 beyond c, 0 beyond 3 c.
+
+    Markers not seen keep 1 (they carry no weight anyway); c may be one threshold or one
+    per marker.
+    """
+    new = np.where(r > c, (c / np.where(r > 0, r, 1.0)) ** 2, 1.0)
+    return np.where(seen & (r <= 3.0 * c), new, np.where(seen, 0.0, 1.0))
+
+
+class FilterPaths:
+    """The EKF and Kalman-smoother methods of `kc_ros.pipeline.Pipeline`."""
+
+    def _make_filters(self):
+        """The EKF or the per-coordinate Kalman smoother, with the current noise values."""
+        self.ekf = self.kalman = None
+        sd, jerk = self._noise['kalman.measurement_noise'], self._noise['kalman.process_noise']
+        if sd is None or jerk is None:
+            sd, jerk = DEFAULT_NOISE        # provisional: replaced when the tuning is done
+        keep = None if self.lag is None else self.lag + 1
+        if self.method == 'ekf':
+            self.ekf = ModelEKF(self.model, self.projector, jerk ** 2, sd,
+                                keep=0 if self.lag == 0 else keep)
+        elif self.kalman_smoother:
+            self.kalman = CoordinateKalman(self.model.n_coords, jerk ** 2, sd, keep=keep)
+            self._kalman_scaled = False
+
+    # -- per-coordinate Kalman smoother + projection (kcp, kc, raw with a lag) -------------
+    def _advance_kalman(self, frame):
+        kal = self.kalman
+        if not self._kalman_scaled:
+            self._scale_kalman(frame)
+        z = np.where(frame.measured, frame.q_star, np.nan)
+        if frame.restart or kal.x is None:
+            start = self._warm_start(frame)
+            kal.start(np.where(frame.measured, frame.q_star, start), tag=frame)
+        else:
+            kal.step(frame.h, z, tag=frame)
+        got = kal.lag.smooth(self.lag) if self.lag is not None else None
+        return [] if got is None else [self._smoothed_estimate(*got)]
+
+    def _scale_kalman(self, frame):
+        """Angles get the marker noise divided by their vector's length (rad)."""
+        kal, cons = self.kalman, self._cons
+        start = frame.guess if frame.guess is not None else self._first_guess(
+            frame.q_star, frame.seen)
+        sd = np.full(self.model.n_coords, np.sqrt(kal.r[0]))
+        q = np.full(self.model.n_coords, kal.q[0])
+        if self.model.n_angles:
+            P = cons.extended(np.nan_to_num(start))
+            ua, ub = cons.angle_points[:, 0], cons.angle_points[:, 1]
+            r = np.linalg.norm(P[ub] - P[ua], axis=1)
+            r = np.where(np.isfinite(r) & (r > 0), r, self.model.length_scale)
+            sd[self._angle_slice] /= r
+            q[self._angle_slice] /= r ** 2
+        kal.r, kal.q = sd ** 2, q
+        self._kalman_scaled = True
+
+    def _smoothed_estimate(self, x, frame):
+        """Project a smoothed state of a held frame; the stream's output state moves on."""
+        self._emitted = frame.index
+        if self.ekf is not None:
+            proj = self.ekf.solve_state(x, frame.q_out[1], frame.q_out[0])
+            q, qd, qdd = proj.q, proj.qd, proj.qdd
+            return self._estimate(frame, q, qd, qdd, proj, frame.weights,
+                                  frame.q_out[2])
+        n = self.model.n_coords
+        zs, zds, zdds = x[:n], x[n:2 * n], x[2 * n:]
+        q_start = self._warm_start(frame)
+        measured = frame.measured.copy()
+        q_in = np.where(measured, zs, q_start)
+        q, qd, qdd, proj, weights = self._project(frame, q_in, zds, zdds, measured)
+        if self.projector.method == 'raw':
+            self._store(frame.t, np.where(measured, q, q_in), np.where(measured, qd, 0.0),
+                        np.where(measured, qdd, 0.0))
+        else:
+            self._store(frame.t, q, qd, qdd)
+        return self._estimate(frame, q, qd, qdd, proj, weights)
+
+    # -- EKF on the independent coordinates -------------------------------------------
+    def _advance_ekf(self, frame):
+        ekf = self.ekf
+        if frame.restart or ekf.ind is None:
+            # A (re)start: the first frame projected as by KCP, at rest.
+            q_start = self._warm_start(frame)
+            measured = frame.measured.copy()
+            q_in = np.where(measured, frame.q_star, q_start)
+            zeros = np.zeros_like(q_in)
+            q, qd, qdd, proj, weights = self._project(frame, q_in, zeros, zeros, measured)
+            frame.q_out = (q.copy(), None, None)
+            ekf.start(q, tag=frame)
+            unknown = None
+        else:
+            factors = np.ones(self.model.n_markers) if frame.weights is None \
+                else np.clip(frame.weights, 0.0, None)
+            factors = np.where(frame.seen, factors, 0.0)
+            weights = frame.weights
+            down = self._gate(frame, factors)
+            if down is not None:
+                factors = factors * down
+                weights = down if weights is None else weights * down
+            proj = ekf.step(frame.h, frame.X, factors, tag=frame)
+            if not proj.converged:
+                # Lost (no consistent configuration near the update): start again from
+                # this frame's markers, as after a gap.
+                self.ekf_restarts += 1
+                frame.restart = True
+                return self._advance_ekf(frame)
+            q, qd, qdd = proj.q, proj.qd, proj.qdd
+            unknown = self._ekf_unknown()
+        frame.weights = weights
+        frame.q_out = (q.copy(), ekf.ind.copy(), unknown)
+        self._store(frame.t, q, qd, qdd)
+        if self.lag == 0:
+            return [self._estimate(frame, q, qd, qdd, proj, weights, unknown)]
+        got = ekf.lag.smooth(self.lag) if self.lag is not None else None
+        return [] if got is None else [self._smoothed_estimate(got[0], got[1][0])]
+
+    def _gate(self, frame, factors):
+        """
+        Outlier factors from the innovation, widened by the prediction's uncertainty.
+
+        With ``outliers.threshold`` 0 the gate only catches gross errors (a mislabelled or
+        ghost marker): half the model's length scale beyond _EKF_GATE standard deviations
+        of the marker's innovation. A tighter, purely statistical gate would lock out a
+        marker the filter lags behind (fast motion under a low process noise) for good.
+        """
+        h = frame.t - self._t
+        ekf = self.ekf
+        pred = ekf.prediction(h)[:self._marker_cols].reshape(frame.X.shape)
+        sd = ekf.predicted_marker_sd(h)
+        if self.outlier_threshold > 0:
+            c = self.outlier_threshold + 3.0 * sd
+        else:
+            c = (_EKF_GATE * np.sqrt(sd ** 2 + self.model.dimension * ekf.r)
+                 + 0.5 * self.model.length_scale)
+        r = np.linalg.norm(frame.X - pred, axis=1)
+        seen = factors > 0
+        new = outlier_factors(r, c, seen)
+        if (new[seen] == 0.0).sum() > 0.5 * seen.sum():
+            return None      # most markers "outliers": the filter is lost, not the markers
+        return None if (new >= 1.0).all() else new
+
+    def _ekf_unknown(self):
+        """Points whose position SD exceeds ten marker noises (long occlusions): NaN."""
+        ekf = self.ekf
+        k = ekf.ind.size
+        Tp = ekf.T[:self._n_pc]
+        var = ((Tp @ ekf.P[:k, :k]) * Tp).sum(axis=1).reshape(self.model.n_points, -1)
+        limit = 10.0 * np.sqrt(ekf.r)
+        bad = np.sqrt(np.maximum(var.sum(axis=1), 0.0)) > limit
+        return bad if bad.any() else None
+
+    # -- tuning -------------------------------------------------------------------------
+    def _tune(self, held):
+        """Choose the 'auto' values from the held frames (`kc_ros.autotune`)."""
+        def make(overrides):
+            return type(self)(self.model, self.params.replace(dict(overrides, **{
+                'smoother.lag_frames': 0, 'outliers.threshold': 0.0})))
+
+        self.tuned = choose(self.model, self.params, self.auto, held, make)
+        if 'smoother.cutoff_hz' in self.tuned:
+            self.smoother.cutoff_hz = self.tuned['smoother.cutoff_hz']
+            self.smoother.damping = self.tuned['smoother.damping']
+            self.smoother._h_map = None
+        for name in ('kalman.measurement_noise', 'kalman.process_noise'):
+            if name in self.tuned:
+                self._noise[name] = self.tuned[name]
+        self._make_filters()
