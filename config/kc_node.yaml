@@ -16,10 +16,12 @@ kc_node:
       gamma: 3.5                # Newmark gamma (eq. 6), dimensionless, >= 1/2 (cutoff_hz 0)
       beta: 40.0                # Newmark beta (eq. 5), dimensionless, >= (1/2 + gamma)^2 / 4
       cutoff_hz: 0.0            # Hz; > 0 derives gamma and beta from this cut-off and `damping`;
-                                # auto: Winter's residual analysis of the first tuning.frames
+                                # auto: cut-off and damping chosen on the first tuning.frames
+                                # frames (best prediction of the markers 30 ms ahead)
       lag_frames: 0             # frames; N > 0 publishes frame n - N smoothed with frames up to n
                                 # (fixed-lag RTS smoother, stamped with frame n - N); 0 = causal
-      damping: 0.707            # damping ratio of the cut-off pole pair, dimensionless, in (0, 1]
+      damping: 0.707            # damping ratio of the cut-off pole pair, in (0, 1]; chosen with
+                                # the cut-off when cutoff_hz is auto
       max_gap: 0.2              # s; a gap between frames longer than this restarts the smoother
     projection:
       penalty: 1.0e+6           # penalty factor alpha of eqs. (10)-(12), dimensionless, > 0

@@ -29,6 +29,9 @@ from kc_ros.kalman import cutoff_from_process_noise, process_noise_from_cutoff
 from kc_ros.smoother import newmark_from_cutoff
 from kc_ros.tuning import residual_analysis
 
+# The parameters an 'auto' choice sets (smoother.damping with smoother.cutoff_hz).
+CHOSEN = ('smoother.cutoff_hz', 'smoother.damping', 'kalman.measurement_noise',
+          'kalman.process_noise')
 # Provisional (measurement SD m, jerk density m s^-2.5) while 'auto' values are pending.
 DEFAULT_NOISE = (0.01, 30.0)
 # The noise level never goes below this fraction of the model's length scale.
@@ -115,6 +118,11 @@ def choose(model, params, auto, held, make_pipeline):
     out['kalman.measurement_noise'], out['kalman.process_noise'] = sd, jerk
     out['kalman.cutoff_hz'] = cutoff_from_process_noise(jerk ** 2, sd, h)
     return out
+
+
+def chosen_parameters(tuned):
+    """The parameter values an 'auto' choice fixed (to give them as numbers)."""
+    return {k: v for k, v in tuned.items() if k in CHOSEN}
 
 
 def prediction_horizon(h):

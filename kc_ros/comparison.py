@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 
+from kc_ros.autotune import chosen_parameters
 from kc_ros.benchmark import make_fourbar_trial
 from kc_ros.metrics import effective_lag, eta, format_eta_table
 from kc_ros.model import load_model, raw_coordinates
@@ -53,7 +54,7 @@ def fourbar_runs():
     """(label, parameter overrides, zero_lag) of the four-bar table, baselines first."""
     runs = [('KC Newmark (3.5, 40) [baseline]', dict(PAPER, method='kc'), False),
             ('KCP Newmark (3.5, 40) [paper]', PAPER, False),
-            ('KCP Newmark auto (residual analysis)', {'smoother.cutoff_hz': 'auto'}, False),
+            ('KCP Newmark auto (prediction)', {'smoother.cutoff_hz': 'auto'}, False),
             ('EKF auto', {'method': 'ekf'}, False),
             ('EKF fourbar_ekf.yaml', EKF_FOURBAR, False)]
     for lag in LAGS[1:]:
@@ -83,8 +84,7 @@ def _timed_run(model, overrides, t, markers, zero_lag=False):
     pipe = Pipeline(model, load_params(None, overrides), zero_lag=zero_lag)
     tr = pipe.run(t, markers)
     fixed = dict(overrides)
-    fixed.update({k: v for k, v in pipe.tuned.items() if k in (
-        'smoother.cutoff_hz', 'kalman.measurement_noise', 'kalman.process_noise')})
+    fixed.update(chosen_parameters(pipe.tuned))
     again = Pipeline(model, load_params(None, fixed), zero_lag=zero_lag)
     start = time.perf_counter()
     again.run(t, markers)
@@ -246,7 +246,7 @@ def main(argv=None):
         print('   oracle settings: ' + '; '.join(oracle))
         for label, key in (('EKF', 'EKF auto'), ('KCP Kalman', 'KCP Kalman auto')):
             lag_rows = [rows[key if lag == 0 else f'{key}, lag {lag}'] for lag in LAGS] \
-                if label == 'EKF' else [rows['KCP Newmark auto (residual analysis)']] + \
+                if label == 'EKF' else [rows['KCP Newmark auto (prediction)']] + \
                 [rows[f'{key}, lag {lag}'] for lag in LAGS[1:]]
             zero = rows[f'{key}, zero-lag (RTS)']
             curves[(label, pattern)] = (LAGS, [r[1] for r in lag_rows],

@@ -130,6 +130,7 @@ class ModelEKF:
             from kc_ros._kernels import convective, evaluate
             self._evaluate, self._convective_kernel = evaluate, convective
         self.last_T, self.last_rcond = None, 1.0
+        self.factors = None       # marker factors of the last update (0 = not used)
         self.loglik = 0.0         # log-likelihood of the innovations (after a burn-in)
         self.loglik_terms = 0
         self.reset()
@@ -339,7 +340,7 @@ class ModelEKF:
             self.lag.push(self.x, None, None, (tag, ind))
 
     def _process(self, h):
-        key = (h, self.ind.tobytes(), self._q_per.tobytes())
+        key = (round(h, 9), self.ind.tobytes(), self._q_per.tobytes())   # h to the ns
         if self._process_key != key:       # mostly the same h and partition: keep them
             k = self.ind.size
             self._process_key = key
@@ -379,55 +380,21 @@ class ModelEKF:
             The consistent frame (also kept as the next frame's linearisation point).
 
         """
-        k = self.ind.size
         self._since_start += 1
         F, Q = self._process(h)
         xp = F @ self.x
         Pp = F @ self.P @ F.T + Q
         q_pred = self.prediction(h)
-        dim = self.model.dimension
-        use = (np.isfinite(markers).all(axis=1) & (factors > 0))
-        rows = np.flatnonzero(np.repeat(use, dim))
-        x, P = xp, Pp
-        if rows.size:
-            y = markers.reshape(-1)[rows] - q_pred[rows]            # innovation
-            H = self.T[rows]                                       # dmarkers / dz
-            R = self.r / np.repeat(factors, dim)[rows]
-            PHt = Pp[:, :k] @ H.T
-            S = H @ PHt[:k] + np.diag(R)
-            try:
-                cf = scipy.linalg.cho_factor(S, check_finite=False)
-                K = scipy.linalg.cho_solve(cf, PHt.T, check_finite=False).T
-                if self._since_start >= _BURN_IN:
-                    # log N(y; 0, S), for the choice of the noise levels ('auto')
-                    self.loglik -= 0.5 * (2.0 * np.log(np.diag(cf[0])).sum()
-                                          + y @ scipy.linalg.cho_solve(cf, y)
-                                          + y.size * math.log(2.0 * math.pi))
-                    self.loglik_terms += 1
-            except np.linalg.LinAlgError:
-                K = PHt @ np.linalg.pinv(S)
-            x = xp + K @ y
-            P = Pp - K @ PHt.T
-            P = 0.5 * (P + P.T)
+        x, P, proj, loglik, projected = self._measure(xp, Pp, q_pred, markers, factors)
+        self.factors = factors
+        if loglik is not None and self._since_start >= _BURN_IN:
+            self.loglik += loglik
+            self.loglik_terms += 1
+        if projected:
+            self.nearest_frames += 1
         gain_prev = None
         if self.lag is not None:
             gain_prev = scipy.linalg.solve(Pp, F @ self.P, assume_a='pos').T
-        # Newton starts from the first-order update of every coordinate.
-        q_lin = q_pred + self.T @ (x[:k] - q_pred[self.ind])
-        proj = self.solve(x[:k], x[k:2 * k], x[2 * k:], q_lin)
-        if not proj.converged:
-            # The update left the domain of the independents (no dependents satisfy the
-            # constraints with them: a large innovation on a small body): every coordinate
-            # moved to first order, then projected (`nearest`); that is the state.
-            proj = self.nearest(q_lin, self.T @ x[k:2 * k], self.T @ x[2 * k:])
-            if proj.converged:
-                ind = self.ind
-                x = np.concatenate((proj.q[ind], proj.qd[ind], proj.qdd[ind]))
-                # The partition is changed next (last_rcond is 0); its covariance map is
-                # the last frame's T: at the projection T may be singular (the projection
-                # lands on the edge of the old independents' domain).
-                self.last_T = self.T
-                self.nearest_frames += 1
         self.x, self.P = x, P
         maps = None
         if proj.converged:
@@ -444,6 +411,55 @@ class ModelEKF:
             self.lag.push(self.x, xp, gain_prev, (tag, self.ind),
                           None if maps is None else maps.back)
         return proj
+
+    def _measure(self, xp, Pp, q_pred, markers, factors):
+        """
+        The update of one frame from the prediction, not yet committed.
+
+        Returns x, P, the consistent frame, the innovations' log-likelihood (None without
+        a measurement) and whether the update had to be projected (`nearest`).
+        """
+        k = self.ind.size
+        dim = self.model.dimension
+        use = (np.isfinite(markers).all(axis=1) & (factors > 0))
+        rows = np.flatnonzero(np.repeat(use, dim))
+        x, P, loglik = xp, Pp, None
+        if rows.size:
+            y = markers.reshape(-1)[rows] - q_pred[rows]            # innovation
+            H = self.T[rows]                                       # dmarkers / dz
+            R = self.r / np.repeat(factors, dim)[rows]
+            PHt = Pp[:, :k] @ H.T
+            S = H @ PHt[:k] + np.diag(R)
+            try:
+                cf = scipy.linalg.cho_factor(S, check_finite=False)
+                K = scipy.linalg.cho_solve(cf, PHt.T, check_finite=False).T
+                # log N(y; 0, S), for the choice of the noise levels ('auto')
+                loglik = -0.5 * (2.0 * np.log(np.diag(cf[0])).sum()
+                                 + y @ scipy.linalg.cho_solve(cf, y)
+                                 + y.size * math.log(2.0 * math.pi))
+            except np.linalg.LinAlgError:
+                K = PHt @ np.linalg.pinv(S)
+            x = xp + K @ y
+            P = Pp - K @ PHt.T
+            P = 0.5 * (P + P.T)
+        # Newton starts from the first-order update of every coordinate.
+        q_lin = q_pred + self.T @ (x[:k] - q_pred[self.ind])
+        proj = self.solve(x[:k], x[k:2 * k], x[2 * k:], q_lin)
+        projected = False
+        if not proj.converged:
+            # The update left the domain of the independents (no dependents satisfy the
+            # constraints with them: a large innovation on a small body): every coordinate
+            # moved to first order, then projected (`nearest`); that is the state.
+            proj = self.nearest(q_lin, self.T @ x[k:2 * k], self.T @ x[2 * k:])
+            if proj.converged:
+                ind = self.ind
+                x = np.concatenate((proj.q[ind], proj.qd[ind], proj.qdd[ind]))
+                # The partition is changed next (last_rcond is 0); its covariance map is
+                # the last frame's T: at the projection T may be singular (the projection
+                # lands on the edge of the old independents' domain).
+                self.last_T = self.T
+                projected = True
+        return x, P, proj, loglik, projected
 
     def _adopt(self, ind, q, T=None):
         """Make ``ind`` the partition at the consistent q (T = dq/dz there, if known)."""

@@ -115,15 +115,21 @@ class FilterPaths:
             ekf.start(q, tag=frame)
             unknown = None
         else:
-            factors = np.ones(self.model.n_markers) if frame.weights is None \
+            given = np.ones(self.model.n_markers) if frame.weights is None \
                 else np.clip(frame.weights, 0.0, None)
-            factors = np.where(frame.seen, factors, 0.0)
-            weights = frame.weights
+            given = np.where(frame.seen, given, 0.0)
+            factors = given
             down = self._gate(frame, factors)
             if down is not None:
                 factors = factors * down
-                weights = down if weights is None else weights * down
+            down = self._inconsistent_markers(frame)
+            if down is not None:
+                factors = factors * down
             proj = ekf.step(frame.h, frame.X, factors, tag=frame)
+            weights = frame.weights
+            cut = np.where(given > 0, ekf.factors / np.where(given > 0, given, 1.0), 1.0)
+            if (cut < 1.0).any():
+                weights = cut if weights is None else weights * cut
             if not proj.converged:
                 # Lost (no consistent configuration near the update): start again from
                 # this frame's markers, as after a gap.
@@ -131,7 +137,7 @@ class FilterPaths:
                 frame.restart = True
                 return self._advance_ekf(frame)
             q, qd, qdd = proj.q, proj.qd, proj.qdd
-            unknown = self._ekf_unknown()
+            unknown = self._ekf_unknown(ekf.factors > 0)
         frame.weights = weights
         frame.q_out = (q.copy(), ekf.ind.copy(), unknown)
         self._store(frame.t, q, qd, qdd)
@@ -142,22 +148,20 @@ class FilterPaths:
 
     def _gate(self, frame, factors):
         """
-        Outlier factors from the innovation, widened by the prediction's uncertainty.
+        Outlier factors of gross errors (a mislabelled or ghost marker) from the innovation.
 
-        With ``outliers.threshold`` 0 the gate only catches gross errors (a mislabelled or
-        ghost marker): half the model's length scale beyond _EKF_GATE standard deviations
-        of the marker's innovation. A tighter, purely statistical gate would lock out a
-        marker the filter lags behind (fast motion under a low process noise) for good.
+        A marker is down-weighted beyond half the model's length scale plus _EKF_GATE
+        standard deviations of its innovation. A tighter gate on the innovation would lock
+        out a marker the filter lags behind (fast motion under a low process noise) for
+        good; ``outliers.threshold`` is applied after the update instead
+        (`_posterior_reweight`).
         """
         h = frame.t - self._t
         ekf = self.ekf
         pred = ekf.prediction(h)[:self._marker_cols].reshape(frame.X.shape)
         sd = ekf.predicted_marker_sd(h)
-        if self.outlier_threshold > 0:
-            c = self.outlier_threshold + 3.0 * sd
-        else:
-            c = (_EKF_GATE * np.sqrt(sd ** 2 + self.model.dimension * ekf.r)
-                 + 0.5 * self.model.length_scale)
+        c = (_EKF_GATE * np.sqrt(sd ** 2 + self.model.dimension * ekf.r)
+             + 0.5 * self.model.length_scale)
         r = np.linalg.norm(frame.X - pred, axis=1)
         seen = factors > 0
         new = outlier_factors(r, c, seen)
@@ -165,14 +169,39 @@ class FilterPaths:
             return None      # most markers "outliers": the filter is lost, not the markers
         return None if (new >= 1.0).all() else new
 
-    def _ekf_unknown(self):
-        """Points whose position SD exceeds ten marker noises (long occlusions): NaN."""
+    def _inconsistent_markers(self, frame):
+        """
+        With ``outliers.threshold`` > 0: factors of the markers the model cannot fit, or None.
+
+        The frame's raw markers are projected as by KCP and reweighted (`Pipeline._reweight`):
+        a marker farther than the threshold from the consistent frame is down-weighted. The
+        test is on the frame alone: after the EKF's update the distances would also hold
+        the filter's lag behind fast motion (a foot at 50 Hz is 20-40 mm behind), which is
+        no marker error.
+        """
+        if self.outlier_threshold <= 0:
+            return None
+        q_in = np.where(frame.measured, frame.q_star, self._warm_start(frame))
+        zeros = np.zeros_like(q_in)
+        proj = self.projector.project(q_in, zeros, zeros, frame.w, q_start=q_in)
+        if not np.isfinite(proj.q).all():
+            return None
+        return self._reweight(proj, frame.X, frame.seen, q_in, zeros, zeros, frame.w)[1]
+
+    def _ekf_unknown(self, used):
+        """
+        Points whose position SD exceeds ten marker noises (long occlusions): NaN.
+
+        Markers used in the frame's update (``used``) are measured, whatever the linearised
+        covariance says (near a partition change it can overstate their spread).
+        """
         ekf = self.ekf
         k = ekf.ind.size
         Tp = ekf.T[:self._n_pc]
         var = ((Tp @ ekf.P[:k, :k]) * Tp).sum(axis=1).reshape(self.model.n_points, -1)
         limit = 10.0 * np.sqrt(ekf.r)
         bad = np.sqrt(np.maximum(var.sum(axis=1), 0.0)) > limit
+        bad[:self.model.n_markers] &= ~used
         return bad if bad.any() else None
 
     # -- tuning -------------------------------------------------------------------------

@@ -124,6 +124,12 @@ class ProcessSummary:
         Input messages on output topic names, not copied (re-processing).
     not_converged : int
         Frames whose projection did not converge.
+    tuned : dict
+        The 'auto' values chosen and what was measured to choose them.
+    lag : str
+        'causal', 'lag N frames' or 'zero lag'.
+    filter_events : dict
+        ``method: ekf``: partition changes, projected updates and restarts of the filter.
 
     """
 
@@ -143,6 +149,7 @@ class ProcessSummary:
     diagnostics: int = 0
     tuned: dict = field(default_factory=dict)
     lag: str = 'causal'
+    filter_events: dict = field(default_factory=dict)
 
     @property
     def frames_per_second(self):
@@ -168,6 +175,8 @@ class ProcessSummary:
             lines.append('  auto values: ' + ', '.join(
                 f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
                 for k, v in self.tuned.items()))
+        if self.filter_events:
+            lines.append('  ekf: ' + ', '.join(f'{v} {k}' for k, v in self.filter_events.items()))
         extra = f', {self.replaced} old output messages replaced' if self.replaced else ''
         lines.append(f'  {self.messages_copied} input messages copied, '
                      f'{self.diagnostics} /diagnostics written{extra}')
@@ -404,6 +413,11 @@ class _Run:
         for est in ests:
             out += [(t, d, log_ns) for t, d in self._outputs(est, 0.0, log_ns)]
         self.summary.tuned = dict(self.pipe.tuned)
+        if self.pipe.ekf is not None:
+            self.summary.filter_events = {
+                'repartitions': self.pipe.ekf.repartitions,
+                'projected updates': self.pipe.ekf.nearest_frames,
+                'restarts': self.pipe.ekf_restarts}
         if not self._since:
             return out
         stamp_ns, last_log = self._last

@@ -34,9 +34,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kc_ros.autotune import chosen_parameters
 from kc_ros.metrics import effective_lag, eta
 from kc_ros.model import model_from_dict
-from kc_ros.params import AUTO, load_params
+from kc_ros.params import load_params
 from kc_ros.pipeline import Pipeline
 
 DOF_NAMES = ('pelvis_tx', 'pelvis_ty', 'pelvis_tilt', 'hip', 'knee')
@@ -539,7 +540,7 @@ def _run_kc(model, t, markers, overrides, repeats=1):
     pipe.warm_up()
     traj = pipe.run(t, markers)
     fixed = dict(overrides)
-    fixed.update({k: v for k, v in pipe.tuned.items() if k in AUTO})
+    fixed.update(chosen_parameters(pipe.tuned))
     if fixed != overrides:
         pipe = Pipeline(model, load_params(None, fixed))
         pipe.warm_up()

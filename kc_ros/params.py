@@ -49,9 +49,11 @@ SPEC = {
     'smoother.beta': (40.0, 'Newmark beta (eq. 5), >= (1/2 + gamma)^2 / 4; used when '
                             'cutoff_hz is 0'),
     'smoother.cutoff_hz': (0.0, "Hz; > 0 derives gamma and beta from this cut-off and damping "
-                                "for each step size; 'auto' chooses it by Winter's residual "
-                                "analysis of the first tuning.frames frames"),
-    'smoother.damping': (0.707, 'damping ratio of the cut-off pole pair, in (0, 1]'),
+                                "for each step size; 'auto' chooses it and the damping on the "
+                                "first tuning.frames frames (the pair whose consistent output "
+                                "best predicts the markers 30 ms ahead)"),
+    'smoother.damping': (0.707, "damping ratio of the cut-off pole pair, in (0, 1]; chosen "
+                                "with the cut-off when cutoff_hz is 'auto'"),
     'smoother.lag_frames': (0, 'frames: N > 0 publishes frame n - N smoothed with the frames up '
                                'to n (fixed-lag Rauch-Tung-Striebel smoother; for kcp, kc and '
                                'raw it replaces Newmark by a constant-acceleration Kalman '

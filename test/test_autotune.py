@@ -12,6 +12,7 @@ import re
 import numpy as np
 import pytest
 
+from kc_ros.autotune import chosen_parameters
 from kc_ros.benchmark import GAUSSIAN_SIGMA, make_fourbar_trial
 from kc_ros.ekf import _BURN_IN
 from kc_ros.errors import ParamError
@@ -101,8 +102,9 @@ def test_cutoff_auto_is_the_chosen_cutoff_given_as_a_number(fourbar):
     truth, markers = make_fourbar_trial('gaussian', 0)
     auto = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'}))
     a = auto.run(truth.t, planar(markers))
-    fixed = Pipeline(fourbar, params({'smoother.cutoff_hz': auto.tuned['smoother.cutoff_hz'],
-                                      'smoother.damping': auto.tuned['smoother.damping']}))
+    chosen = chosen_parameters(auto.tuned)
+    assert set(chosen) == {'smoother.cutoff_hz', 'smoother.damping'}
+    fixed = Pipeline(fourbar, params(chosen))
     assert fixed.immediate
     b = fixed.run(truth.t, planar(markers))
     for field in ('t', 'q', 'qd', 'qdd'):

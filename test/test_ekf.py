@@ -363,11 +363,14 @@ def test_ekf_follows_a_measured_walk_consistently(model_file, walk):
     assert traj.converged.all(), np.flatnonzero(~traj.converged)
     # measured: no restart on either; the c3d walk needs the projected update on 3 frames
     assert pipe.ekf_restarts == 0
-    # NaN only for points reported unrecoverable (the c3d's LFT1, unseen in its first
-    # frames while the filter is still uncertain: 13 frames)
+    # NaN only for points reported unrecoverable, and only missing markers are: on the c3d
+    # walk LFT1, unseen for its first 25 frames while the filter is still uncertain, and
+    # the left foot, all three markers unseen for the last 4 frames (measured: 25 frames)
     lost = traj.point_status == UNRECOVERABLE
     assert np.isfinite(traj.points[~lost]).all() and np.isnan(traj.points[lost]).all()
-    assert lost.any(axis=1).sum() <= 0.05 * len(traj.t)
+    assert not lost[:, model.n_markers:].any()
+    assert not (lost[:, :model.n_markers] & np.isfinite(trial.markers).all(axis=2)).any()
+    assert lost.any(axis=1).sum() <= 0.06 * len(traj.t)
     ok = np.isfinite(traj.q).all(axis=1)
     r = residuals(model, traj.q[ok], traj.qd[ok], traj.qdd[ok])
     assert r.max(axis=0).max() <= CONSISTENT, r.max(axis=0)
@@ -396,3 +399,29 @@ def test_diagnostics_of_a_pipeline_still_calibrating(fourbar):
     pipe = Pipeline(open_model, params(EKF, **{'calibration.frames': 10}))
     assert pipe.projector is None and pipe.ekf is None
     assert tuning_report(pipe) == {'lag_frames': '0'}
+
+
+def test_ekf_down_weights_the_mistracked_c3d_marker():
+    walk = 'c3dorg_Sample01_Eb015pr.c3d'
+    if not (DATA / walk).is_file():
+        pytest.skip(f'no measured data at {DATA / walk} (../shared/data next to the project)')
+    pytest.importorskip('ezc3d', reason='reading C3D needs ezc3d')
+    from kc_ros.mocap_files import read_mocap
+    from kc_ros.pipeline import DOWNWEIGHTED
+    model = load_model(CONFIG / 'c3d_sample01_clusters_calibrated.yaml')
+    trial = read_mocap(DATA / walk).select(model.marker_names)
+    # the shipped parameter file's threshold; fixed noise values (the ones 'auto' chooses)
+    pipe = Pipeline(model, params({'method': 'ekf', 'outliers.threshold': 0.015,
+                                   'kalman.measurement_noise': 0.004165,
+                                   'kalman.process_noise': 74.8}))
+    traj = pipe.run(trial.t, trial.markers)
+    assert traj.converged.all()
+    # The test is the frame's consistency with the model (as KCP's), not the distance after
+    # the update: that one holds the filter's lag behind the swinging foot, and judged on
+    # it the left foot lost all its markers at frame 23 and the filter restarted 3 times.
+    assert pipe.ekf_restarts == 0
+    i = model.marker_names.index('RSK1')
+    down = traj.point_status[140:161, i] == DOWNWEIGHTED
+    assert down.sum() > len(down) / 2
+    # measured: markers down-weighted on 48 of the 450 frames
+    assert (traj.point_status == DOWNWEIGHTED).any(axis=1).sum() < 0.2 * len(traj.t)
