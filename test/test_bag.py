@@ -31,7 +31,7 @@ from kc_ros.errors import FrameError
 from kc_ros.model import calibrate, save_model
 from kc_ros.mocap_files import read_mocap
 from kc_ros import offline, plotting
-from kc_ros.params import config_path
+from kc_ros.params import config_path, parse_override
 from kc_ros.smoother import WARMUP
 from kc_ros import study as study_module
 from kc_ros.study import study
@@ -218,6 +218,46 @@ def test_process_equals_a_direct_pipeline_run(fourbar_bags):
         assert [(stamp_ns(m), lt, pt) for m, lt, pt in got[topic]] == [
             (ns, ns, ns) for ns in estimates]
         assert {m.header.frame_id for m, _, _ in got[topic]} == {'world'}
+
+
+EKF_FIXED = ['-p', 'method:=ekf', '-p', 'kalman.measurement_noise:=0.05',
+             '-p', 'kalman.process_noise:=1.2']
+
+
+@pytest.mark.parametrize('argv, zero_lag, lag_line', [
+    (['--zero-lag'] + EKF_FIXED, True, 'outputs zero-lag (whole trial smoothed)'),
+    (['-p', 'smoother.lag_frames:=5'] + EKF_FIXED, False,
+     'outputs 5 frames behind (fixed-lag smoother)'),
+    (['-p', 'smoother.cutoff_hz:=auto'], False, 'outputs causal')])
+def test_process_with_lag_zero_lag_or_auto_equals_a_direct_pipeline_run(
+        tmp_path, capsys, fourbar_bags, argv, zero_lag, lag_line):
+    raw = fourbar_bags[0]
+    out = tmp_path / 'o.mcap'
+    code, text, err = run(capsys, 'process', raw, out, '--params', PARAMS, *argv)
+    assert code == 0, err
+    assert '201 frames in (/markers), 201 out, 0 dropped' in text
+    assert lag_line in text
+    overrides = dict(parse_override(a) for a in argv if ':=' in a)
+    model = fourbar_model()
+    pipe = Pipeline(model, load_params(PARAMS, overrides), zero_lag=zero_lag)
+    clouds = [m for m, _, _ in decoded(raw, ['/markers'])['/markers']]
+    estimates = {}
+    for msg in clouds:
+        t = msg.header.stamp.sec + msg.header.stamp.nanosec / 1e9
+        markers = np.frombuffer(bytes(msg.data), '<f8').reshape(-1, 3)
+        for est in pipe.push(t, markers, tag=stamp_ns(msg)):
+            estimates[est.tag] = est
+    for est in pipe.flush():
+        estimates[est.tag] = est
+    # every frame once, in stamp order, each output stamped with its own input frame
+    assert list(estimates) == [stamp_ns(m) for m in clouds]
+    check_outputs_equal_direct_run(out, model, estimates)
+    if overrides.get('method') == 'ekf':
+        assert 'ekf: 0 repartitions, 0 projected updates, 0 restarts' in text
+    if 'smoother.cutoff_hz' in overrides:
+        assert 'auto values: frames 100' in text
+        assert f"smoother.cutoff_hz {pipe.tuned['smoother.cutoff_hz']:.4g}" in text
+        assert f"smoother.damping {pipe.tuned['smoother.damping']:.4g}" in text
 
 
 def test_process_copies_every_input_topic_unchanged(fourbar_bags):
