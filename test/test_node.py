@@ -566,6 +566,81 @@ def test_calibration_from_the_stream(shared, trial, tmp_path):
         assert shared.set_params({'calibration.frames': 0})[0].successful
 
 
+def offline_pushed(frames, overrides):
+    """What `Pipeline.push` gives for the same clouds (held frames included): stamp -> Estimate."""
+    params = load_params(PARAMS_FILE, overrides)
+    model = load_model(params.model_path())
+    pipe, out = Pipeline(model, params), {}
+    for cloud in frames:
+        key = stamp_to_ns(cloud.header.stamp)
+        for est in pipe.push(stamp_to_sec(cloud.header.stamp),
+                             markers_from_cloud(cloud, model.n_markers), tag=key):
+            out[est.tag] = est
+    return out
+
+
+def publish_paced(graph, frames):
+    """Publish frames one by one, spinning a little after each (no queue overflow)."""
+    for cloud in frames:
+        graph.publish(cloud)
+        for _ in range(3):
+            graph.executor.spin_once(timeout_sec=0.005)
+
+
+CAUSAL = {'method': 'kcp', 'smoother.lag_frames': 0, 'smoother.cutoff_hz': 0.0,
+          'kalman.measurement_noise': 'auto', 'kalman.process_noise': 'auto'}
+
+
+def set_or_fail(graph, values):
+    results = graph.set_params(values)
+    assert all(r.successful for r in results), [r.reason for r in results]
+
+
+def test_ekf_with_a_lag_over_dds(shared, trial):
+    """Frame n - 5 comes out, with frame n - 5's stamp, once frame n is in: as Pipeline.push."""
+    overrides = {'method': 'ekf', 'smoother.lag_frames': 5,
+                 'kalman.measurement_noise': 0.05, 'kalman.process_noise': 1.2}
+    try:
+        set_or_fail(shared, overrides)
+        frames = clouds(trial[:60], stream_start(60))
+        expected = offline_pushed(frames, overrides)
+        assert len(expected) == 55
+        publish_paced(shared, frames)
+        check_stream(shared, frames[:55], expected)
+        shared.spin_until(lambda: False, 0.3, 'nothing', fail=False)
+        assert not any(stamp_to_ns(c.header.stamp) in shared.coordinates for c in frames[55:])
+        after = shared.diagnostics_after()
+        assert after['lag_frames'] == 5
+        assert after['ekf.restarts'] == 0 and after['ekf.repartitions'] == 0
+    finally:
+        set_or_fail(shared, CAUSAL)
+
+
+def test_auto_cutoff_over_dds(shared, trial):
+    """'auto' holds the first tuning.frames (100) frames, then publishes them all."""
+    overrides = {'smoother.cutoff_hz': 'auto'}
+    try:
+        set_or_fail(shared, overrides)
+        frames = clouds(trial[:110], stream_start(110))
+        expected = offline_pushed(frames, overrides)
+        publish_paced(shared, frames[:60])
+        holding = shared.diagnostics_after()
+        assert holding['auto'] == 'smoother.cutoff_hz'
+        assert holding['auto.state'] == 'holding frames (60 of 100)'
+        assert not any(stamp_to_ns(c.header.stamp) in shared.coordinates for c in frames[:60])
+        publish_paced(shared, frames[60:])
+        check_stream(shared, frames, expected)
+        chosen = shared.diagnostics_after(condition=lambda d: d['auto.state'] == 'chosen')
+        tuned = Pipeline(load_model(load_params(PARAMS_FILE).model_path()),
+                         load_params(PARAMS_FILE, overrides))
+        tuned.run(np.array([stamp_to_sec(c.header.stamp) for c in frames]),
+                  np.array([markers_from_cloud(c, 2) for c in frames]))
+        assert chosen['auto.smoother.cutoff_hz'] == tuned.tuned['smoother.cutoff_hz']
+        assert chosen['auto.smoother.damping'] == tuned.tuned['smoother.damping']
+    finally:
+        set_or_fail(shared, CAUSAL)
+
+
 @pytest.mark.parametrize('name, value, says', [
     ('smoother.beta', 1.0, 'smoother.beta: 1.0 is outside the stability region'),
     ('smoother.gamma', 0.3, 'smoother.gamma out of range'),
