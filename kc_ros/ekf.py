@@ -5,24 +5,34 @@ The state is a set of independent coordinates z of the model (as many as it
 has degrees of freedom), with their velocities and accelerations, moving with
 constant acceleration disturbed by white jerk (`kc_ros.kalman`). The markers
 are the measurements; a missing or rejected marker is simply not part of the
-frame's measurement vector. Everything else comes from the kinematic solver:
-given z, zdot, zddot, the projection (`kc_ros.projector`, weights on z only)
-solves Phi(q) = 0 for the dependent coordinates with q[z] held, then
-Phi_q qdot = 0 and Phi_q qddot = -Phidot_q qdot with qdot[z] = zdot and
-qddot[z] = zddot: the KC solve of Silva and Ambrosio with z as the drivers, so
-the outputs satisfy the constraints at all three levels.
+frame's measurement vector. Everything else comes from the kinematic solver,
+the KC solve of Silva and Ambrosio with z as the drivers: Newton-Raphson on
+the dependent coordinates solves Phi(q) = 0 with q[z] held (from the
+first-order update q_pred + T dz, so two or three factorisations a frame;
+chord steps while the residual falls fast), and the factorisation at the
+solution gives Phi_q qdot = 0 and Phi_q qddot = -Phidot_q qdot with
+qdot[z] = zdot, qddot[z] = zddot: the outputs satisfy the constraints at all
+three levels. Redundant constraints (every pair of a rigid body of four or
+more points) are reduced to a square, regular row block.
 
 The independent coordinates are the model's ``drivers`` when they determine
 the rest (the four-bar's crank), otherwise a coordinate partition
 (Wehage and Haug, 1982): the columns of Phi_q that are not pivots of a
 column-pivoted QR factorisation, point coordinates preferred over angles. A
 partition degrades as the model moves (the dependent block of Phi_q becomes
-ill-conditioned); the filter then changes to a fresh one and carries its state
-and covariance over through the map dz' = T[z'] dz, T = dq/dz.
+ill-conditioned); the filter changes to a fresh one when the block's
+condition number or |T| has grown, and carries its state and covariance over
+through the tangent map dz' = T[z'] dz, T = dq/dz.
+
+An update can leave the domain of the independents (no dependents satisfy
+the constraints with them: a large innovation on a small body, a 6 cm foot
+moving 8 cm a frame): Newton then fails, and the first-order update of every
+coordinate is projected onto the model instead (`ModelEKF.nearest`, counted in
+``nearest_frames``); the partition is changed there.
 
 Per frame the prediction is q + h qdot + h^2/2 qddot of the last consistent
 frame (on the manifold to O(h^3)), the measurement Jacobian dmarkers/dz the
-marker rows of T at the last frame; one projection per frame.
+marker rows of T at the last frame.
 """
 
 import math
@@ -101,7 +111,8 @@ class ModelEKF:
     ----------
     model : Model
     projector : Projector
-        A 'kcp' projector of the model (the kinematic solver).
+        A 'kcp' projector of the model: its tolerance ends Newton, its compiled kernels
+        evaluate the constraints, and it projects an update Newton cannot complete.
     process_noise : float
         Jerk spectral density of the markers' motion, m^2 / s^5; each independent
         coordinate gets it divided by the square of how far the markers move per unit of
