@@ -222,8 +222,13 @@ class CoordinateKalman:
         if self.lag is not None:
             self.lag.reset()
 
-    def start(self, z, zd=None, zdd=None, sd=(1.0, 10.0, 100.0), tag=None):
-        """(Re)start every coordinate at z with broad velocity and acceleration priors."""
+    def start(self, z, zd=None, zdd=None, sd=(10.0, 100.0), tag=None):
+        """
+        (Re)start every coordinate at z with broad velocity and acceleration priors.
+
+        ``sd`` are the prior standard deviations of velocity and acceleration (units of z
+        per second and per second squared); the position's is the measurement noise.
+        """
         n = self.n
         self.x = np.zeros((n, 3))
         self.x[:, 0] = z
@@ -233,8 +238,8 @@ class CoordinateKalman:
             self.x[:, 2] = zdd
         self.P = np.zeros((n, 3, 3))
         self.P[:, 0, 0] = self.r
-        self.P[:, 1, 1] = sd[1] ** 2
-        self.P[:, 2, 2] = sd[2] ** 2
+        self.P[:, 1, 1] = sd[0] ** 2
+        self.P[:, 2, 2] = sd[1] ** 2
         if self.lag is not None:
             self.lag.push(self.x.T.ravel(), None, None, tag)
         return self.x[:, 0].copy(), self.x[:, 1].copy(), self.x[:, 2].copy()

@@ -242,7 +242,8 @@ class ResidualAnalysis:
         One cut-off for all columns: the median of ``cutoffs_hz`` over the columns analysed.
     noise_sd : float
         The median of ``noise_rms`` over the columns analysed: for white noise an estimate
-        of its SD (see ``noise_rms``).
+        of its SD (see ``noise_rms``); 0 where that median is negative (the line's
+        intercept below zero: no noise detectable above the signal's own residual).
     skipped : tuple of (int, str)
         Column index and reason (``'constant'``, ``'too_few_samples'``) of every column
         left out.
@@ -396,5 +397,5 @@ def residual_analysis(X, h, frequencies=None, order=2):
         cutoffs[j] = _cutoff(f, residuals[:, j], noise[j])
     return ResidualAnalysis(frequencies=f, residuals=residuals, noise_rms=noise,
                             cutoffs_hz=cutoffs, cutoff_hz=float(np.median(cutoffs[used])),
-                            noise_sd=float(np.median(noise[used])),
+                            noise_sd=max(0.0, float(np.median(noise[used]))),
                             skipped=tuple(sorted(skipped)))

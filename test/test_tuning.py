@@ -288,3 +288,13 @@ def test_residual_analysis_validation():
         residual_analysis(x, H, order=True)
     with pytest.raises(ValueError, match=r'got shape \(\)'):
         residual_analysis(1.0, H)
+
+
+def test_noise_level_of_a_noiseless_signal_is_not_negative():
+    # The clean four-bar's markers (100 frames): the fitted intercepts (noise_rms) are
+    # mostly just below zero (measured: median -5.9e-5 m).
+    from kc_ros.benchmark import make_fourbar_trial
+    _, markers = make_fourbar_trial('none', 0)
+    result = residual_analysis(markers[:100].reshape(100, -1), 0.01)
+    assert np.median(result.noise_rms) < 0.0
+    assert result.noise_sd == 0.0
