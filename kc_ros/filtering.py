@@ -205,18 +205,22 @@ class FilterPaths:
         return bad if bad.any() else None
 
     # -- tuning -------------------------------------------------------------------------
-    def _tune(self, held):
-        """Choose the 'auto' values from the held frames (`kc_ros.autotune`)."""
+    def _choose(self, held):
+        """The 'auto' values chosen from the held frames (`kc_ros.autotune`); no state change."""
         def make(overrides):
             return type(self)(self.model, self.params.replace(dict(overrides, **{
                 'smoother.lag_frames': 0, 'outliers.threshold': 0.0})))
 
-        self.tuned = choose(self.model, self.params, self.auto, held, make)
-        if 'smoother.cutoff_hz' in self.tuned:
-            self.smoother.cutoff_hz = self.tuned['smoother.cutoff_hz']
-            self.smoother.damping = self.tuned['smoother.damping']
+        return choose(self.model, self.params, self.auto, held, make)
+
+    def _apply_tuned(self, tuned):
+        """Use chosen 'auto' values from now on."""
+        self.tuned = tuned
+        if 'smoother.cutoff_hz' in tuned:
+            self.smoother.cutoff_hz = tuned['smoother.cutoff_hz']
+            self.smoother.damping = tuned['smoother.damping']
             self.smoother._h_map = None
         for name in ('kalman.measurement_noise', 'kalman.process_noise'):
-            if name in self.tuned:
-                self._noise[name] = self.tuned[name]
+            if name in tuned:
+                self._noise[name] = tuned[name]
         self._make_filters()

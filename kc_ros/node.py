@@ -73,7 +73,7 @@ class KcNode(Node):
         try:
             self._params = self._declare(params_dir)
             self._model = load_model(self._params.model_path())
-            self._pipeline = Pipeline(self._model, self._params)
+            self._pipeline = Pipeline(self._model, self._params, background_tuning=True)
             self._pipeline.warm_up()
         except BaseException:
             self.destroy_node()
@@ -92,6 +92,8 @@ class KcNode(Node):
             ('/diagnostics', DiagnosticArray))}
         self._sub = self.create_subscription(PointCloud2, 'markers', self._on_markers, qos_in)
         self._timer = self.create_timer(self._params['diagnostics_period'], self._diagnose)
+        # releases the frames held for 'auto' when its background search ends between frames
+        self._collector = self.create_timer(0.05, self._collect)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(f'model {self._params.model_path()}, method '
                                f'{self._params["method"]}, input {self._sub.topic_name}')
@@ -147,6 +149,17 @@ class KcNode(Node):
         for est in ests:
             self._publish(est, ms / len(ests))
 
+    def _collect(self):
+        try:
+            ests = self._pipeline.collect()
+        except Exception as exc:   # a bug must not stop the stream
+            self.get_logger().error(f'internal error: {exc!r}')
+            return
+        for header, exc in self._pipeline.take_late_drops():
+            self._drop(frame_reason(exc), header, exc)
+        for est in ests:
+            self._publish(est, 0.0)
+
     def _publish(self, est, ms):
         """Publish one estimate, with the header of its input message (its tag)."""
         header, pub, model = est.tag, self._pub, self._pipeline.model
@@ -183,7 +196,7 @@ class KcNode(Node):
             params = self._params.replace(changes)
             model = self._model if params['model'] == self._params['model'] else \
                 load_model(params.model_path())
-            pipeline = Pipeline(model, params)
+            pipeline = Pipeline(model, params, background_tuning=True)
             pipeline.warm_up()
         except KcError as exc:
             self.get_logger().warning(f'rejected parameters {changes}: {exc}')

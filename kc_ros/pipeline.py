@@ -28,6 +28,7 @@ records returned in `kc_ros.estimates`.
 
 from dataclasses import replace
 import math
+import threading
 
 import numpy as np
 
@@ -68,6 +69,11 @@ class Pipeline(FilterPaths):
         Defaults if omitted (`load_params`).
     zero_lag : bool
         Offline: smooth the whole trial both ways (`flush` returns every frame).
+    background_tuning : bool
+        Live: choose the 'auto' values in a thread once ``tuning.frames`` frames are held,
+        go on holding frames meanwhile, and release them all with the first `push` after
+        the search ended (the node: no pause of the stream). Off, `push` searches in
+        place. The values chosen are the same.
 
     Frames go in with `push` (or `step`, for a configuration that answers every frame at
     once: lag 0, no 'auto' value) and come out as `Estimate`, in input order, each with
@@ -75,7 +81,8 @@ class Pipeline(FilterPaths):
 
     """
 
-    def __init__(self, model, params=None, zero_lag=False):
+    def __init__(self, model, params=None, zero_lag=False, background_tuning=False):
+        self.background_tuning = bool(background_tuning)
         self.params = params if params is not None else load_params()
         p = self.params
         self.method = p['method']
@@ -140,6 +147,7 @@ class Pipeline(FilterPaths):
         self._angle_ref = None
         self._calibration = []
         self._held = []         # frames held for tuning
+        self._tuner = None      # the background search, while it runs (background_tuning)
         self._count = 0
         self._emitted = -1
         self._late_drops = []
@@ -152,6 +160,11 @@ class Pipeline(FilterPaths):
     def held(self):
         """Frames held for tuning, not yet processed."""
         return len(self._held)
+
+    @property
+    def searching(self):
+        """True while a background search for the 'auto' values runs."""
+        return self._tuner is not None and self._tuner.is_alive()
 
     @property
     def immediate(self):
@@ -261,15 +274,61 @@ class Pipeline(FilterPaths):
         if not self._tuned_now:
             self._held.append((t, m, weights, tag))
             self._t_in = t
+            if self._tuner is not None:
+                return self._release_held() if not self._tuner.is_alive() else []
             if len(self._held) < self.tuning_frames:
+                return []
+            if self.background_tuning:
+                self._start_tuner()
                 return []
             return self._release_held()
         return self._advance(self._prepare(t, m, weights, tag))
 
+    def collect(self):
+        """
+        The held frames' estimates once a background search has ended, else [].
+
+        `push` releases them too; this is for a stream that pauses meanwhile (the node
+        calls it from a timer).
+        """
+        if self._tuner is not None and not self._tuner.is_alive():
+            return self._release_held()
+        return []
+
+    def _start_tuner(self):
+        """Choose the 'auto' values in a thread; frames go on being held meanwhile."""
+        held = list(self._held)
+        result = {}
+
+        def job():
+            try:
+                result['tuned'] = self._choose(held)
+            except Exception as exc:     # given to the stream's thread when it collects
+                result['error'] = exc
+        self._tuner = threading.Thread(target=job, name='kc_ros auto tuning', daemon=True)
+        self._tuner_result = result
+        self._tuner.start()
+
     def _release_held(self):
         """Tune on the held frames, then process them all; a frame that fails is kept aside."""
         held, self._held = self._held, []
-        self._tune(held)
+        try:
+            if self._tuner is not None:
+                self._tuner.join()
+                result, self._tuner = self._tuner_result, None
+                if 'error' in result:
+                    raise result['error']
+                tuned = result['tuned']
+            else:
+                tuned = self._choose(held)
+        except Exception as exc:       # a bug: the held frames are reported, not lost
+            self._tuner = None
+            self._t_in = None
+            for frame in held:
+                self._late_drops.append((frame[3], FrameError(
+                    f"choosing the 'auto' values failed: {exc!r}", 'internal_error')))
+            return []
+        self._apply_tuned(tuned)
         self._tuned_now = True
         self._t_in = None
         out = []

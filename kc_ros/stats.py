@@ -92,8 +92,12 @@ def tuning_report(pipeline):
     out = {'lag_frames': lag}
     if pipeline.auto:
         out['auto'] = ', '.join(pipeline.auto)
-        out['auto.state'] = 'chosen' if pipeline.tuned else (
-            f'holding frames ({pipeline.held} of {pipeline.tuning_frames})')
+        if pipeline.tuned:
+            out['auto.state'] = 'chosen'
+        elif pipeline.searching:
+            out['auto.state'] = f'choosing ({pipeline.held} frames held)'
+        else:
+            out['auto.state'] = f'holding frames ({pipeline.held} of {pipeline.tuning_frames})'
     for key, value in pipeline.tuned.items():
         out[f'auto.{key}'] = f'{value:.6g}' if isinstance(value, float) else str(value)
     ekf = pipeline.ekf

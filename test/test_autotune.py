@@ -8,6 +8,7 @@ chosen values given as numbers, and the messages of kc_ros.params.validate.
 
 from pathlib import Path
 import re
+import time
 
 import numpy as np
 import pytest
@@ -207,3 +208,61 @@ def test_kalman_noises_must_be_positive(name, value):
                                                    f'got {float(value)!r}')):
         params({name: value})
     assert params({name: 1e-6})[name] == 1e-6
+
+
+# -- background search (the node) --------------------------------------------------------
+@pytest.mark.parametrize('overrides', [{'smoother.cutoff_hz': 'auto'}, {'method': 'ekf'}])
+def test_background_search_gives_the_same_estimates(fourbar, overrides):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    inline = Pipeline(fourbar, params(overrides)).run(truth.t, m)
+    pipe = Pipeline(fourbar, params(overrides), background_tuning=True)
+    out, searching = [], []
+    for k, (tk, mk) in enumerate(zip(truth.t, m)):
+        out += pipe.push(tk, mk, tag=k)
+        searching.append(pipe.searching)
+        time.sleep(0.002)         # a stream's pace: the search runs meanwhile
+    out += pipe.flush()
+    # held while searching, then every frame once, in order, as the in-place search gives
+    assert not any(searching[:99]) and searching[99]
+    assert [e.tag for e in out] == list(range(len(truth.t)))
+    np.testing.assert_array_equal(np.array([e.qd for e in out]), inline.qd)
+    assert not pipe.searching
+
+
+def test_diagnostics_while_searching(fourbar):
+    import threading
+    from kc_ros.stats import tuning_report
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    pipe = Pipeline(fourbar, params({'method': 'ekf'}), background_tuning=True)
+    go, search = threading.Event(), pipe._choose
+    pipe._choose = lambda held: go.wait(30.0) and search(held)     # a search held back
+    for k in range(101):
+        assert pipe.push(truth.t[k], m[k], tag=k) == []
+    assert pipe.searching
+    assert tuning_report(pipe)['auto.state'] == 'choosing (101 frames held)'
+    go.set()
+    out = pipe.flush()                     # waits for the search, then releases every frame
+    assert [e.tag for e in out] == list(range(101))
+    assert tuning_report(pipe)['auto.state'] == 'chosen' and pipe.tuned['frames'] == 100
+
+
+@pytest.mark.parametrize('background', [False, True])
+def test_a_failing_search_reports_the_held_frames(fourbar, background):
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    pipe = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto', 'tuning.frames': 30}),
+                    background_tuning=background)
+
+    def broken(held):
+        raise RuntimeError('no search today')
+    pipe._choose = broken
+    out = [e for k in range(30) for e in pipe.push(truth.t[k], m[k], tag=k)]
+    out += pipe.flush()
+    drops = pipe.take_late_drops()
+    assert out == [] and [tag for tag, _ in drops] == list(range(30))
+    assert all(exc.reason == 'internal_error' and 'no search today' in str(exc)
+               for _, exc in drops)
+    pipe._choose = type(pipe)._choose.__get__(pipe)      # the next frames are held again
+    assert pipe.push(truth.t[30], m[30], tag=30) == [] and pipe.held == 1
