@@ -16,6 +16,10 @@ aligns it with the truth) and the time per frame, for
   and the field's standard, a zero-lag Butterworth (cut-off by residual
   analysis) + KCP.
 
+The synthetic 3D chain of kc_ros.synthetic (40 markers on 8 bodies, truth
+known): the same eta, for the baselines, the auto-tuned Newmark, the EKF
+causal, with lag 5 and zero-lag, and Butterworth + KCP.
+
 The gait trials of ../shared/data (no truth): eta against a zero-lag offline
 reference (Butterworth at the residual-analysis cut-off + KCP, the field's
 standard processing, so that the reference favours none of our methods).
@@ -38,6 +42,7 @@ from kc_ros.params import config_path, load_params
 from kc_ros.pipeline import Pipeline
 from kc_ros.smoother import WARMUP
 from kc_ros.study import project_trial, STUDY_PATTERNS
+from kc_ros.synthetic import chain_model, chain_states, chain_trial
 from kc_ros.tuning import residual_analysis, zero_lag_derivatives
 
 PAPER = {'method': 'kcp', 'smoother.gamma': 3.5, 'smoother.beta': 40.0}
@@ -162,6 +167,42 @@ def fourbar_table(pattern, seeds, model=None, log=None):
     return rows, oracle_settings
 
 
+def chain_runs():
+    """(label, parameter overrides, zero_lag) of the 3D chain table, baselines first."""
+    # KC holds the 7 driver angles, which do not determine the chain's 27 degrees of
+    # freedom: its least-norm Newton drifts (the row shows what KC gives, as the baseline).
+    return [('KC Newmark (3.5, 40) [baseline, 7 of 27 dof]', dict(PAPER, method='kc'), False),
+            ('KCP Newmark (3.5, 40) [paper]', PAPER, False),
+            ('KCP Newmark auto (prediction)', {'smoother.cutoff_hz': 'auto'}, False),
+            ('EKF auto', {'method': 'ekf'}, False),
+            ('EKF auto, lag 5', {'method': 'ekf', 'smoother.lag_frames': 5}, False),
+            ('EKF auto, zero-lag (RTS)', {'method': 'ekf'}, True)]
+
+
+def chain_table(seeds, duration=2.0, noise=0.002):
+    """
+    Rows of the synthetic 3D chain (40 markers, 8 bodies, 7 joint centres, 7 driver
+    angles; truth known), means over the noise seeds (the chain itself is seed 0's).
+    """
+    model = chain_model()
+    per = {}
+    for seed in seeds:
+        t, markers = chain_trial(duration=duration, noise=noise, noise_seed=seed + 1)
+        true = chain_states(model, t)
+        for label, over, zero in chain_runs():
+            tr, _, ms = _timed_run(model, over, t, markers, zero)
+            per.setdefault(label, []).append(_scores(true, (tr.q, tr.qd, tr.qdd), t) + [ms])
+        bw, _, ms = butterworth_kcp(model, t, markers)
+        per.setdefault('Butterworth zero-lag + KCP [field]', []).append(
+            _scores(true, tuple(bw), t) + [ms])
+    paper = np.mean(per['KCP Newmark (3.5, 40) [paper]'], axis=0)
+    rows = {}
+    for label, vals in per.items():
+        v = np.mean(vals, axis=0)
+        rows[label] = [v[0], v[1], v[2], v[1] / paper[1], v[2] / paper[2], v[3], v[4]]
+    return rows
+
+
 def gait_tables(data, log=print):
     """eta of every causal method against the zero-lag reference on the gait trials."""
     from kc_ros.mocap_files import read_mocap
@@ -251,6 +292,10 @@ def main(argv=None):
             zero = rows[f'{key}, zero-lag (RTS)']
             curves[(label, pattern)] = (LAGS, [r[1] for r in lag_rows],
                                         [r[2] for r in lag_rows], (zero[1], zero[2]))
+    rows = chain_table(args.seeds)
+    print('\n== synthetic 3D chain (40 markers, 8 bodies, 100 Hz, 2 s, 2 mm noise, truth '
+          'known)')
+    print(format_eta_table(list(rows.items()), COLUMNS, 'method'))
     if not args.no_gait:
         for title, rows in gait_tables(args.data):
             print(f'\n== {title}')

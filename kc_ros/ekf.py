@@ -44,10 +44,10 @@ from kc_ros.kalman import FixedLag, jerk_covariance, transition
 from kc_ros.projector import Projection
 
 # A partition is changed when |T| grows past this multiple of its size at the partition,
-_REPARTITION_GROWTH = 3.0
+_REPARTITION_GROWTH = 10.0
 # or when the dependent block's reciprocal condition number falls below this fraction of
 # its value at the partition.
-_CONDITION_DROP = 0.2
+_CONDITION_DROP = 0.05
 # Newton iterations of the dependent coordinates (quadratic: 2-3 from the prediction).
 _NEWTON_ITERATIONS = 12
 _HALVINGS = 4
@@ -412,11 +412,10 @@ class ModelEKF:
             self.q, self.qd, self.qdd = proj.q.copy(), proj.qd.copy(), proj.qdd.copy()
             self.T = self.last_T
             if self._degraded():
-                maps = self._repartition(self.q, self.T)
+                maps = self._repartition(self.q, self.qd, self.qdd, self.T)
                 if maps is not None:
                     xp, self.P = maps.state(xp), maps.covariance(self.P)
-                    ind = self.ind
-                    self.x = np.concatenate((self.q[ind], self.qd[ind], self.qdd[ind]))
+                    self.x = maps.state(self.x)      # exactly the frame's new state
         if self.lag is not None:
             # Stored in the partition of the frame; the backward pass maps back.
             self.lag.push(self.x, xp, gain_prev, (tag, self.ind),
@@ -483,13 +482,16 @@ class ModelEKF:
         self._rcond0 = self._rcond(lu, J, dep, rows) if lu is not None else 1.0
         self._q_per = self.process_noise / self._scales(self.T) ** 2
 
-    def _repartition(self, q, T_old):
+    def _repartition(self, q, qd, qdd, T_old):
         """
-        A fresh partition at the consistent q, or None where it is the present one.
+        A fresh partition at the consistent frame (q, qd, qdd), or None where it is the
+        present one.
 
         Returns the `_Change` that maps stacked states (z, zdot, zddot) and covariances
-        from the old independents to the new ones (the tangent map T_old[new] about q,
-        exact for velocities) and differences back (T_new[old]).
+        from the old independents to the new ones, affinely about the frame: the frame's
+        own state maps to its new one exactly (accelerations with their convective part:
+        qddot[new] is not T_old[new] zddot_old), differences by the tangent map
+        T_old[new]; and differences back by T_new[old].
         """
         new = partition(self._jacobian(q), self.model.angle_index, self.model.driver_index)
         if np.array_equal(new, self.ind):
@@ -498,7 +500,8 @@ class ModelEKF:
         old = self.ind
         T_new = self.sensitivity(q, new)
         change = _Change(np.kron(np.eye(3), T_old[new]), np.kron(np.eye(3), T_new[old]),
-                         q[old], q[new])
+                         np.concatenate((q[old], qd[old], qdd[old])),
+                         np.concatenate((q[new], qd[new], qdd[new])))
         self._adopt(new, q, T_new)
         self.repartitions += 1
         return change
@@ -509,21 +512,25 @@ class ModelEKF:
                 or self.last_rcond < _CONDITION_DROP * self._rcond0)
 
     def solve_state(self, x, ind, q_start):
-        """`solve` for a stacked state (z, zdot, zddot) in the independents ``ind``."""
+        """
+        `solve` for a stacked state (z, zdot, zddot) in the independents ``ind`` (a smoothed
+        frame), Newton started from the first-order move of the consistent ``q_start``.
+        """
         k = ind.size
-        return self.solve(x[:k], x[k:2 * k], x[2 * k:], q_start, ind)
+        q0 = np.asarray(q_start, float)
+        q_lin = q0 + self.sensitivity(q0, ind) @ (x[:k] - q0[ind])
+        return self.solve(x[:k], x[k:2 * k], x[2 * k:], q_lin, ind)
 
 
 class _Change:
-    """A change of independent coordinates at one consistent configuration."""
+    """A change of independent coordinates at one consistent frame."""
 
-    def __init__(self, G, back, z_old, z_new):
+    def __init__(self, G, back, x_old, x_new):
         self.G, self.back = G, back
-        self._ref_old = np.concatenate((z_old, np.zeros(2 * z_old.size)))
-        self._ref_new = np.concatenate((z_new, np.zeros(2 * z_new.size)))
+        self._ref_old, self._ref_new = x_old, x_new     # the frame's stacked states
 
     def state(self, x):
-        """A stacked state in the new coordinates (positions about the configuration)."""
+        """A stacked state in the new coordinates (affinely about the frame)."""
         return self.G @ (x - self._ref_old) + self._ref_new
 
     def covariance(self, P):

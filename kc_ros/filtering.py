@@ -19,6 +19,7 @@ from kc_ros.kalman import CoordinateKalman
 # Innovation gate of the EKF without an outlier threshold (see FilterPaths._gate), in
 # standard deviations: a marker is down-weighted beyond it and skipped beyond three times.
 _EKF_GATE = 6.0
+_LOST = 'lost'     # what _gate returns when most markers fail it
 
 
 def outlier_factors(r, c, seen):
@@ -120,6 +121,10 @@ class FilterPaths:
             given = np.where(frame.seen, given, 0.0)
             factors = given
             down = self._gate(frame, factors)
+            if down is _LOST:
+                # Most markers far outside the prediction: the filter has lost the subject
+                # (not the markers): start again from this frame's markers.
+                return self._restart_lost(frame)
             if down is not None:
                 factors = factors * down
             down = self._inconsistent_markers(frame)
@@ -133,9 +138,7 @@ class FilterPaths:
             if not proj.converged:
                 # Lost (no consistent configuration near the update): start again from
                 # this frame's markers, as after a gap.
-                self.ekf_restarts += 1
-                frame.restart = True
-                return self._advance_ekf(frame)
+                return self._restart_lost(frame)
             q, qd, qdd = proj.q, proj.qd, proj.qdd
             unknown = self._ekf_unknown(ekf.factors > 0)
         frame.weights = weights
@@ -145,6 +148,13 @@ class FilterPaths:
             return [self._estimate(frame, q, qd, qdd, proj, weights, unknown)]
         got = ekf.lag.smooth(self.lag) if self.lag is not None else None
         return [] if got is None else [self._smoothed_estimate(got[0], got[1][0])]
+
+    def _restart_lost(self, frame):
+        """Start the EKF again at this frame, from its markers alone (the state is lost)."""
+        self.ekf_restarts += 1
+        frame.restart = True
+        self._q = None          # the warm start is the markers' first guess, not the state
+        return self._advance_ekf(frame)
 
     def _gate(self, frame, factors):
         """
@@ -166,7 +176,7 @@ class FilterPaths:
         seen = factors > 0
         new = outlier_factors(r, c, seen)
         if (new[seen] == 0.0).sum() > 0.5 * seen.sum():
-            return None      # most markers "outliers": the filter is lost, not the markers
+            return _LOST     # most markers "outliers": the filter is lost, not the markers
         return None if (new >= 1.0).all() else new
 
     def _inconsistent_markers(self, frame):

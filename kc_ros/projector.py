@@ -263,7 +263,7 @@ class Projector:
                 np.asarray(qdd_star, float), w,
                 q0, lam, self.alpha, self.dq_tol, self.phi_tol, self.max_iterations,
                 self.refinements, _EPS_WEIGHT, *self._kargs)
-        except np.linalg.LinAlgError:
+        except (np.linalg.LinAlgError, ZeroDivisionError):   # a degenerate start
             nan = np.full(n, np.nan)
             return Projection(nan, nan, nan, np.zeros(m), np.nan, np.nan, np.nan,
                               self.max_iterations, False, w <= 0)

@@ -11,6 +11,7 @@ hinge axis given by two markers of the parent).
 import numpy as np
 
 from kc_ros.model import calibrate, model_from_dict
+from kc_ros.projector import angle_function
 
 SEGMENT_LENGTH = 0.4   # metres between consecutive joint centres
 
@@ -113,6 +114,33 @@ def chain_motion(t, n_bodies=8, per_body=5, seed=0):
     return markers.reshape(n, n_bodies * per_body, 3), joints
 
 
+def chain_coordinates(model, t, seed=0):
+    """The chain's exact q(t) in the model's coordinate order (markers, joints, angles)."""
+    markers, joints = chain_motion(t, seed=seed)
+    n = len(t)
+    q = np.zeros((n, model.n_coords))
+    pc = model.n_points * 3
+    q[:, :pc] = np.concatenate([markers, joints], axis=1).reshape(n, -1)
+    angles = angle_function(model)
+    q[:, pc:] = np.array([angles(qk) for qk in q])
+    return q
+
+
+def chain_states(model, t, seed=0):
+    """
+    Exact (q, qdot, qddot) of the chain at times t, the rates by central differences of
+    the closed form (steps 1e-6 s and 1e-4 s: errors ~1e-9 and ~1e-7 relative).
+    """
+    t = np.asarray(t, float)
+    q = chain_coordinates(model, t, seed)
+    d1, d2 = 1e-6, 1e-4
+    qd = (chain_coordinates(model, t + d1, seed) - chain_coordinates(model, t - d1, seed)) \
+        / (2.0 * d1)
+    qdd = (chain_coordinates(model, t + d2, seed) - 2.0 * q
+           + chain_coordinates(model, t - d2, seed)) / (d2 * d2)
+    return q, qd, qdd
+
+
 def chain_model(n_bodies=8, per_body=5, seed=0):
     """The chain model, calibrated on its exact motion."""
     model = model_from_dict(chain_model_dict(n_bodies, per_body), f'<chain{n_bodies}x{per_body}>')
@@ -121,9 +149,15 @@ def chain_model(n_bodies=8, per_body=5, seed=0):
     return calibrate(model, markers)[0]
 
 
-def chain_trial(duration=2.0, rate=100.0, noise=0.002, n_bodies=8, per_body=5, seed=0):
-    """Times and noisy markers (i.i.d. gaussian, `noise` metres) of the chain."""
+def chain_trial(duration=2.0, rate=100.0, noise=0.002, n_bodies=8, per_body=5, seed=0,
+                noise_seed=None):
+    """
+    Times and noisy markers (i.i.d. gaussian, `noise` metres) of the chain.
+
+    ``seed`` sets the chain (marker layout, joint motion: `chain_model` with the same seed
+    fits it), ``noise_seed`` the noise (default seed + 1).
+    """
     t = np.arange(int(round(duration * rate))) / rate
     markers, _ = chain_motion(t, n_bodies, per_body, seed)
-    rng = np.random.default_rng(seed + 1)
+    rng = np.random.default_rng(seed + 1 if noise_seed is None else noise_seed)
     return t, markers + noise * rng.standard_normal(markers.shape)

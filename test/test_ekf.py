@@ -23,8 +23,7 @@ from kc_ros.metrics import eta
 from kc_ros.model import load_model
 from kc_ros.params import load_params
 from kc_ros.pipeline import MEASURED, Pipeline, RECONSTRUCTED, UNRECOVERABLE
-from kc_ros.projector import angle_function
-from kc_ros.synthetic import chain_model, chain_motion, chain_trial
+from kc_ros.synthetic import chain_coordinates, chain_model, chain_trial
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 EKF = {'method': 'ekf', 'kalman.measurement_noise': 0.05, 'kalman.process_noise': 1.2}
@@ -100,20 +99,8 @@ def test_partition_of_the_fourbar_is_the_crank(fourbar):
             partition(J, fourbar.angle_index, fourbar.driver_index), [CRANK])
 
 
-def chain_truth(model, t, seed=0):
-    """The chain's exact q(t) in the model's coordinate order (markers, joints, angles)."""
-    markers, joints = chain_motion(t, seed=seed)
-    n = len(t)
-    q = np.zeros((n, model.n_coords))
-    pc = model.n_points * 3
-    q[:, :pc] = np.concatenate([markers, joints], axis=1).reshape(n, -1)
-    angles = angle_function(model)
-    q[:, pc:] = np.array([angles(qk) for qk in q])
-    return q
-
-
 def test_partition_of_the_chain_has_no_angles_and_a_regular_dependent_block(chain):
-    q = chain_truth(chain, np.array([0.0, 0.37]))
+    q = chain_coordinates(chain, np.array([0.0, 0.37]))
     assert chain.point_names[chain.n_markers:] == tuple(f'J{k}' for k in range(1, 8))
     for qk in q:
         phi, J = chain.constraints.evaluate(qk)
@@ -207,7 +194,7 @@ def test_step_is_the_same_loop_as_run(fourbar):
 def test_ekf_on_the_3d_chain_beats_kcp_newmark(chain):
     t, markers = chain_trial(duration=0.5)       # 50 frames (an EKF frame costs ~20 ms)
     d = 1e-6
-    qd_true = (chain_truth(chain, t + d) - chain_truth(chain, t - d)) / (2.0 * d)
+    qd_true = (chain_coordinates(chain, t + d) - chain_coordinates(chain, t - d)) / (2.0 * d)
     sd = 0.002                                   # the trial's marker noise, m
     jerk = float(np.sqrt(process_noise_from_cutoff(4.0, sd, 0.01)))
     ekf = Pipeline(chain, params({'method': 'ekf', 'kalman.measurement_noise': sd,
@@ -425,3 +412,35 @@ def test_ekf_down_weights_the_mistracked_c3d_marker():
     assert down.sum() > len(down) / 2
     # measured: markers down-weighted on 48 of the 450 frames
     assert (traj.point_status == DOWNWEIGHTED).any(axis=1).sum() < 0.2 * len(traj.t)
+
+
+def test_smoothing_across_partition_changes(monkeypatch):
+    """
+    The whole-trial smoother hardly depends on where the partition changes: forced to
+    change four times (thresholds 3x |T|, 0.2 rcond), it stays near the run that keeps
+    one partition. (Mapping the states linearly, without the accelerations' convective
+    part, doubled its acceleration error: 32.2 % against 17.5 %.)
+    """
+    import kc_ros.ekf as ekf_module
+    from kc_ros.comparison import _scores
+    from kc_ros.synthetic import chain_states
+    model = chain_model()
+    t, markers = chain_trial(duration=2.0, noise_seed=1)
+    true = chain_states(model, t)
+    sd = 0.002
+    fixed = {'method': 'ekf', 'kalman.measurement_noise': sd,
+             'kalman.process_noise': float(np.sqrt(process_noise_from_cutoff(8.0, sd, 0.01)))}
+
+    def zero_lag():
+        pipe = Pipeline(model, params(fixed), zero_lag=True)
+        tr = pipe.run(t, markers)
+        assert_consistent(model, tr)
+        return np.array(_scores(true, (tr.q, tr.qd, tr.qdd), t)[:3]), pipe.ekf.repartitions
+
+    kept, n_kept = zero_lag()
+    monkeypatch.setattr(ekf_module, '_REPARTITION_GROWTH', 3.0)
+    monkeypatch.setattr(ekf_module, '_CONDITION_DROP', 0.2)
+    changed, n_changed = zero_lag()
+    # measured: kept 0.10 / 1.60 / 17.47 %, changed (4 times) 0.10 / 1.64 / 18.47 %
+    assert n_kept == 0 and n_changed >= 3
+    assert (changed <= 1.2 * kept).all(), (changed, kept)
