@@ -44,10 +44,10 @@ from kc_ros.kalman import FixedLag, jerk_covariance, transition
 from kc_ros.projector import Projection
 
 # A partition is changed when |T| grows past this multiple of its size at the partition,
-_REPARTITION_GROWTH = 10.0
+_REPARTITION_GROWTH = 3.0
 # or when the dependent block's reciprocal condition number falls below this fraction of
 # its value at the partition.
-_CONDITION_DROP = 0.05
+_CONDITION_DROP = 0.2
 # Newton iterations of the dependent coordinates (quadratic: 2-3 from the prediction).
 _NEWTON_ITERATIONS = 12
 _HALVINGS = 4

@@ -416,9 +416,9 @@ def test_ekf_down_weights_the_mistracked_c3d_marker():
 
 def test_smoothing_across_partition_changes(monkeypatch):
     """
-    The whole-trial smoother hardly depends on where the partition changes: forced to
-    change four times (thresholds 3x |T|, 0.2 rcond), it stays near the run that keeps
-    one partition. (Mapping the states linearly, without the accelerations' convective
+    The whole-trial smoother hardly depends on where the partition changes: changing it
+    four times (the default thresholds, 3x |T| and 0.2 rcond), it stays near the run that
+    keeps one partition. (Mapping the states linearly, without the accelerations' convective
     part, doubled its acceleration error: 32.2 % against 17.5 %.)
     """
     import kc_ros.ekf as ekf_module
@@ -437,10 +437,10 @@ def test_smoothing_across_partition_changes(monkeypatch):
         assert_consistent(model, tr)
         return np.array(_scores(true, (tr.q, tr.qd, tr.qdd), t)[:3]), pipe.ekf.repartitions
 
+    changed, n_changed = zero_lag()                  # the default thresholds
+    monkeypatch.setattr(ekf_module, '_REPARTITION_GROWTH', np.inf)
+    monkeypatch.setattr(ekf_module, '_CONDITION_DROP', 0.0)
     kept, n_kept = zero_lag()
-    monkeypatch.setattr(ekf_module, '_REPARTITION_GROWTH', 3.0)
-    monkeypatch.setattr(ekf_module, '_CONDITION_DROP', 0.2)
-    changed, n_changed = zero_lag()
     # measured: kept 0.10 / 1.60 / 17.47 %, changed (4 times) 0.10 / 1.64 / 18.47 %
     assert n_kept == 0 and n_changed >= 3
     assert (changed <= 1.2 * kept).all(), (changed, kept)
