@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Set up a fresh machine and run the main job: a four-bar benchmark bag through the
 # pipeline (kc_bag fourbar -> process -> score -> plot), then the paper's study tables.
+set -eu
 source "$(dirname "$0")/env.sh"
+cd "$ROOT"
 OUT=${KC_DEMO_OUT:-$ROOT/out}
 NOISE=${1:-sinusoidal}
 mkdir -p "$OUT"
