@@ -16,6 +16,7 @@ the file is missing). "step ms" is the node's mean compute time per frame
 (conversion and Pipeline.step) since it started, from /diagnostics.
 
     python bench/bench_node.py [--seconds 5] [--rates 100 500 1000] [--chain-model FILE]
+                               [-p NAME:=VALUE ...]   (e.g. -p method:=ekf)
 
 All processes share this machine's CPUs: the figures include that contention.
 """
@@ -147,14 +148,15 @@ class Receiver:
         rclpy.shutdown(context=self.context)
 
 
-def run_model(label, kind, model_path, rates, seconds, domain, qos_depth=10):
+def run_model(label, kind, model_path, rates, seconds, domain, qos_depth=10, params=()):
     """Start one node for the model, run every rate; return rows of figures."""
     env = _env(domain)
     log = tempfile.TemporaryFile('w+')   # not a pipe: a full pipe would block the node
     node = subprocess.Popen(
         [sys.executable, '-m', 'kc_ros.node', '--ros-args', '--params-file',
          str(ROOT / 'config' / 'kc_node.yaml'), '-p', f'model:={model_path}', '-p',
-         'diagnostics_period:=0.25', '-p', f'qos_depth:={qos_depth}'], env=env, stderr=log)
+         'diagnostics_period:=0.25', '-p', f'qos_depth:={qos_depth}',
+         *[a for p in params for a in ('-p', p)]], env=env, stderr=log)
     rx = Receiver(domain)
     rows = []
     try:
@@ -204,6 +206,8 @@ def main(argv=None):
     ap.add_argument('--chain-model', default=str(ROOT / 'config' / 'chain40.yaml'),
                     help='model file of the 40-marker chain (default config/chain40.yaml)')
     ap.add_argument('--qos-depth', type=int, default=100, help="the node's qos_depth")
+    ap.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                    help='a parameter of the node (e.g. method:=ekf); repeatable')
     ap.add_argument('--domain', type=int, default=200 + os.getpid() % 10,
                     help='ROS_DOMAIN_ID of the four-bar run; +15 for the chain')
     ap.add_argument('--publish', choices=('fourbar', 'chain'), help=argparse.SUPPRESS)
@@ -228,12 +232,13 @@ def main(argv=None):
             models.append((f'{chain.stem} ({len(names)} markers, 3D)', 'chain', str(chain)))
     print(f'{os.cpu_count()} CPUs; {args.seconds:g} s per rate after {WARMUP:g} s warm-up; '
           f'qos_depth {args.qos_depth}; latency = publication to reception of '
-          'consistent/coordinates')
+          'consistent/coordinates' + (f'; node parameters {" ".join(args.param)}'
+                                      if args.param else ''))
     print(f'{"model":<28}{"rate Hz":>8}{"sent":>7}{"back":>7}{"lost %":>8}{"median ms":>10}'
           f'{"p99 ms":>9}{"node in":>9}{"missed":>8}{"step ms":>9}')
     for i, (label, kind, path) in enumerate(models):
         for r in run_model(label, kind, path, args.rates, args.seconds, args.domain + 15 * i,
-                           args.qos_depth):
+                           args.qos_depth, args.param):
             lost = 100.0 * (r['sent'] - r['got']) / max(r['sent'], 1)
             med, p99 = (np.median(r['lat']), np.percentile(r['lat'], 99)) if r['got'] else \
                 (np.nan, np.nan)

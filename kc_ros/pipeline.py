@@ -26,9 +26,11 @@ whole-trial outputs and the 'auto' values are in `kc_ros.filtering`; the
 records returned in `kc_ros.estimates`.
 """
 
+import collections
 from dataclasses import replace
 import math
 import threading
+import time
 
 import numpy as np
 
@@ -40,6 +42,10 @@ from kc_ros.model import calibrate, fill_from_shapes, point_table
 from kc_ros.params import AUTO, load_params
 from kc_ros.projector import angle_function, Projector
 from kc_ros.smoother import NewmarkSmoother
+
+
+# Wall time one push (or collect) may spend on held frames after a background search (s).
+_RELEASE_BUDGET_S = 0.02
 
 
 def _wrap(x):
@@ -140,14 +146,16 @@ class Pipeline(FilterPaths):
         """Forget the stream (the model and parameters stay; 'auto' values are chosen again)."""
         self.smoother.reset()
         self._t = None          # last output frame
-        self._t_in = None       # last input frame
+        self._t_in = None       # last input frame processed
+        self._t_newest = None   # last input frame accepted (held ones included)
         self._q = None
         self._qd = None
         self._qdd = None
         self._angle_ref = None
         self._calibration = []
-        self._held = []         # frames held for tuning
+        self._held = collections.deque()   # frames held for tuning
         self._tuner = None      # the background search, while it runs (background_tuning)
+        self._releasing = False  # values chosen, held frames still being processed
         self._count = 0
         self._emitted = -1
         self._late_drops = []
@@ -174,7 +182,7 @@ class Pipeline(FilterPaths):
     def _collect_calibration(self, t, m):
         """Buffer a frame for calibration from the stream; calibrate when enough are in."""
         self._calibration.append(np.asarray(m, float)[:, :self.model.dimension].copy())
-        self._t_in = t                  # stamps must increase while collecting too
+        self._t_in = self._t_newest = t   # stamps must increase while collecting too
         n = len(self._calibration)
         if n < self.calibration_frames:
             raise FrameError(f'calibrating the model from the stream: frame {n} of '
@@ -230,9 +238,9 @@ class Pipeline(FilterPaths):
             raise FrameError(f'time {t!r} is not a number', 'time') from None
         if not math.isfinite(t):
             raise FrameError(f'time {t!r} is not finite', 'time')
-        if self._t_in is not None and t <= self._t_in:
+        if self._t_newest is not None and t <= self._t_newest:
             raise FrameError(f'stamp {t:.9f} s is not after the previous frame '
-                             f'({self._t_in:.9f} s)', 'stamp_order')
+                             f'({self._t_newest:.9f} s)', 'stamp_order')
         m = np.asarray(markers, float)
         if m.ndim != 2 or m.shape[0] != model.n_markers or m.shape[1] not in (model.dimension, 3):
             raise FrameError(f'markers must have shape ({model.n_markers}, 3), got {m.shape}',
@@ -273,9 +281,13 @@ class Pipeline(FilterPaths):
         self._check_markers(m, weights)
         if not self._tuned_now:
             self._held.append((t, m, weights, tag))
-            self._t_in = t
+            self._t_newest = t
+            if self._releasing:
+                return self._release_some()
             if self._tuner is not None:
-                return self._release_held() if not self._tuner.is_alive() else []
+                if self._tuner.is_alive() or not self._finish_search():
+                    return []
+                return self._release_some()
             if len(self._held) < self.tuning_frames:
                 return []
             if self.background_tuning:
@@ -286,14 +298,16 @@ class Pipeline(FilterPaths):
 
     def collect(self):
         """
-        The held frames' estimates once a background search has ended, else [].
+        Estimates of held frames once a background search has ended, else [].
 
         `push` releases them too; this is for a stream that pauses meanwhile (the node
-        calls it from a timer).
+        calls it from a timer). Like `push` in that state, it processes held frames for at
+        most _RELEASE_BUDGET_S of wall time a call.
         """
         if self._tuner is not None and not self._tuner.is_alive():
-            return self._release_held()
-        return []
+            if not self._finish_search():
+                return []
+        return self._release_some() if self._releasing else []
 
     def _start_tuner(self):
         """Choose the 'auto' values in a thread; frames go on being held meanwhile."""
@@ -309,9 +323,13 @@ class Pipeline(FilterPaths):
         self._tuner_result = result
         self._tuner.start()
 
-    def _release_held(self):
-        """Tune on the held frames, then process them all; a frame that fails is kept aside."""
-        held, self._held = self._held, []
+    def _finish_search(self):
+        """
+        Use the search's values (waiting for a background one); True if there are any.
+
+        A failing search is a bug: the held frames are reported (late drops), not lost,
+        and the stream holds frames for a search again.
+        """
         try:
             if self._tuner is not None:
                 self._tuner.join()
@@ -320,24 +338,47 @@ class Pipeline(FilterPaths):
                     raise result['error']
                 tuned = result['tuned']
             else:
-                tuned = self._choose(held)
-        except Exception as exc:       # a bug: the held frames are reported, not lost
+                tuned = self._choose(list(self._held))
+        except Exception as exc:
             self._tuner = None
-            self._t_in = None
-            for frame in held:
+            for frame in self._held:
                 self._late_drops.append((frame[3], FrameError(
                     f"choosing the 'auto' values failed: {exc!r}", 'internal_error')))
-            return []
+            self._held = collections.deque()
+            return False
         self._apply_tuned(tuned)
-        self._tuned_now = True
         self._t_in = None
+        self._releasing = True
+        return True
+
+    def _release_some(self, budget=None):
+        """
+        Process held frames, oldest first, for at most ``budget`` seconds (None: all).
+
+        The live node's release after a background search: frames keep arriving while the
+        held ones catch up, a slice at a time, so that its input queue is served meanwhile.
+        """
+        budget = _RELEASE_BUDGET_S if budget is None else budget
+        start = time.perf_counter()
         out = []
-        for frame in held:
+        while self._held:
+            frame = self._held.popleft()
             try:
                 out += self._advance(self._prepare(*frame))
             except FrameError as exc:
                 self._late_drops.append((frame[3], exc))
+            if time.perf_counter() - start > budget:
+                break
+        if not self._held:
+            self._releasing = False
+            self._tuned_now = True
         return out
+
+    def _release_held(self):
+        """Tune (if not yet) on the held frames, then process all of them."""
+        if not self._releasing and not self._finish_search():
+            return []
+        return self._release_some(math.inf)
 
     def step(self, t, markers, weights=None):
         """
@@ -410,7 +451,7 @@ class Pipeline(FilterPaths):
         if weights is not None:
             w[:self._marker_cols] *= np.repeat(np.clip(weights, 0.0, None), dim)
             measured &= w > 0
-        self._t_in = t
+        self._t_in = self._t_newest = t
         frame = _Frame(index=self._count, t=t, h=h, restart=restart, X=X, seen=seen,
                        weights=weights, q_star=q_star, measured=measured, w=w, guess=guess,
                        tag=tag)

@@ -266,3 +266,26 @@ def test_a_failing_search_reports_the_held_frames(fourbar, background):
                for _, exc in drops)
     pipe._choose = type(pipe)._choose.__get__(pipe)      # the next frames are held again
     assert pipe.push(truth.t[30], m[30], tag=30) == [] and pipe.held == 1
+
+
+def test_release_after_a_background_search_is_sliced(fourbar, monkeypatch):
+    """Held frames come out a slice per push (here one: a zero time budget), in order."""
+    import kc_ros.pipeline as pipeline_module
+    monkeypatch.setattr(pipeline_module, '_RELEASE_BUDGET_S', 0.0)
+    truth, markers = make_fourbar_trial('gaussian', 0)
+    m = planar(markers)
+    overrides = {'smoother.cutoff_hz': 'auto'}
+    inline = Pipeline(fourbar, params(overrides)).run(truth.t, m)
+    pipe = Pipeline(fourbar, params(overrides), background_tuning=True)
+    counts, out = [], []
+    for k, (tk, mk) in enumerate(zip(truth.t, m)):
+        got = pipe.push(tk, mk, tag=k)
+        counts.append(len(got))
+        out += got
+        if k == 99:
+            pipe._tuner.join()              # the search ends before the next frame
+    assert counts[:100] == [0] * 100 and counts[100:] == [1] * (len(truth.t) - 100)
+    assert pipe.held == 100                # still catching up: each push adds one
+    out += pipe.flush()
+    assert [e.tag for e in out] == list(range(len(truth.t)))
+    np.testing.assert_array_equal(np.array([e.qd for e in out]), inline.qd)
