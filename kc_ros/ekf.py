@@ -50,6 +50,9 @@ _REPARTITION_GROWTH = 3.0
 _CONDITION_DROP = 0.2
 # Newton iterations of the dependent coordinates (quadratic: 2-3 from the prediction).
 _NEWTON_ITERATIONS = 12
+# How far the redundant rows (not in the square block) may be off at a solution, in
+# multiples of the projection tolerance.
+_REDUNDANT_SLACK = 100.0
 _HALVINGS = 4
 # Frames after a (re)start whose innovations do not count in the likelihood.
 _BURN_IN = 10
@@ -261,6 +264,11 @@ class ModelEKF:
             fresh = False
             if not new < 0.1 * size:
                 lu = None
+        if converged and rows.size < phi.size and \
+                np.abs(phi).max() > _REDUNDANT_SLACK * self.projector.phi_tol:
+            # The rows left out are not implied here (the constraints' redundancy changed:
+            # a partition taken at a degenerate configuration): not a solution.
+            converged = False
         if converged and dep.size and not fresh:
             lu = self._factor(J, dep, rows)       # the rates need Phi_q at the solution
             converged = lu is not None
@@ -518,8 +526,12 @@ class ModelEKF:
         """
         k = ind.size
         q0 = np.asarray(q_start, float)
-        q_lin = q0 + self.sensitivity(q0, ind) @ (x[:k] - q0[ind])
-        return self.solve(x[:k], x[k:2 * k], x[2 * k:], q_lin, ind)
+        T = self.sensitivity(q0, ind)
+        q_lin = q0 + T @ (x[:k] - q0[ind])
+        proj = self.solve(x[:k], x[k:2 * k], x[2 * k:], q_lin, ind)
+        if not proj.converged:       # as for an update: the nearest consistent frame
+            proj = self.nearest(q_lin, T @ x[k:2 * k], T @ x[2 * k:])
+        return proj
 
 
 class _Change:

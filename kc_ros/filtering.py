@@ -81,11 +81,21 @@ class FilterPaths:
         kal.r, kal.q = sd ** 2, q
         self._kalman_scaled = True
 
-    def _smoothed_estimate(self, x, frame):
-        """Project a smoothed state of a held frame; the stream's output state moves on."""
+    def _smoothed_estimate(self, x, frame, ind=None):
+        """
+        Project a smoothed state of a held frame; the stream's output state moves on.
+
+        ``ind``: the EKF's independent coordinates of that state (kept with it).
+        """
         self._emitted = frame.index
         if self.ekf is not None:
-            proj = self.ekf.solve_state(x, frame.q_out[1], frame.q_out[0])
+            proj = self.ekf.solve_state(x, ind, frame.q_out[0])
+            if not proj.converged:
+                # No consistent frame near the smoothed state (the filter was about to
+                # lose the subject): the frame keeps its filtered estimate, counted.
+                q, qd, qdd = frame.q_out[0], frame.q_out[3], frame.q_out[4]
+                proj = self.ekf.solve(q[ind], qd[ind], qdd[ind], q, ind)
+                self.smoothing_fallbacks += 1
             q, qd, qdd = proj.q, proj.qd, proj.qdd
             return self._estimate(frame, q, qd, qdd, proj, frame.weights,
                                   frame.q_out[2])
@@ -112,7 +122,14 @@ class FilterPaths:
             q_in = np.where(measured, frame.q_star, q_start)
             zeros = np.zeros_like(q_in)
             q, qd, qdd, proj, weights = self._project(frame, q_in, zeros, zeros, measured)
-            frame.q_out = (q.copy(), None, None)
+            if not proj.converged and self._q is not None:
+                # the last state is no start for what the markers do not show: the
+                # markers' own first guess instead
+                self._q = None
+                measured = frame.measured.copy()
+                q_in = np.where(measured, frame.q_star, self._warm_start(frame))
+                q, qd, qdd, proj, weights = self._project(frame, q_in, zeros, zeros, measured)
+            frame.q_out = (q.copy(), None, None, None, None)
             ekf.start(q, tag=frame)
             unknown = None
         else:
@@ -142,18 +159,21 @@ class FilterPaths:
             q, qd, qdd = proj.q, proj.qd, proj.qdd
             unknown = self._ekf_unknown(ekf.factors > 0)
         frame.weights = weights
-        frame.q_out = (q.copy(), ekf.ind.copy(), unknown)
+        # what the smoothed frame needs: the filtered frame and its independents
+        frame.q_out = (q.copy(), ekf.ind.copy(), unknown, qd.copy(), qdd.copy())
         self._store(frame.t, q, qd, qdd)
         if self.lag == 0:
             return [self._estimate(frame, q, qd, qdd, proj, weights, unknown)]
         got = ekf.lag.smooth(self.lag) if self.lag is not None else None
-        return [] if got is None else [self._smoothed_estimate(got[0], got[1][0])]
+        return [] if got is None else [self._smoothed_estimate(got[0], *got[1])]
 
     def _restart_lost(self, frame):
         """Start the EKF again at this frame, from its markers alone (the state is lost)."""
+        lag = self.ekf.lag
+        if lag is not None and len(lag) and lag.newest_tag()[0] is frame:
+            lag.pop()           # the failed update: the restart's state replaces it
         self.ekf_restarts += 1
         frame.restart = True
-        self._q = None          # the warm start is the markers' first guess, not the state
         return self._advance_ekf(frame)
 
     def _gate(self, frame, factors):

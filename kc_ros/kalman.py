@@ -111,6 +111,17 @@ class FixedLag:
     def __len__(self):
         return len(self._x)
 
+    def newest_tag(self):
+        """The tag of the newest kept frame."""
+        return self._tags[-1]
+
+    def pop(self):
+        """Forget the newest frame (an update that is replaced); the one before ends the window."""
+        for lst in (self._x, self._xp, self._gain, self._back, self._tags):
+            del lst[-1]
+        if self._gain:
+            self._gain[-1] = None
+
     def push(self, x_filtered, x_predicted, gain_previous, tag=None, to_previous=None):
         """
         Store one filtered frame.

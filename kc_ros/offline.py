@@ -418,6 +418,9 @@ class _Run:
                 'repartitions': self.pipe.ekf.repartitions,
                 'projected updates': self.pipe.ekf.nearest_frames,
                 'restarts': self.pipe.ekf_restarts}
+            if self.pipe.lag != 0:
+                self.summary.filter_events['smoothed frames that kept their filtered '
+                                           'estimate'] = self.pipe.smoothing_fallbacks
         if not self._since:
             return out
         stamp_ns, last_log = self._last

@@ -160,6 +160,7 @@ class Pipeline(FilterPaths):
         self._emitted = -1
         self._late_drops = []
         self.ekf_restarts = 0   # EKF frames that found no consistent update and restarted
+        self.smoothing_fallbacks = 0   # smoothed EKF frames that kept the filtered estimate
         self._tuned_now = not self.auto
         if self.projector is not None:
             self._make_filters()
@@ -404,9 +405,9 @@ class Pipeline(FilterPaths):
             return out
         lagged = self.ekf.lag if self.ekf is not None else self.kalman.lag
         for x, tag in lagged.smooth_all():
-            frame = tag[0] if isinstance(tag, tuple) else tag
+            frame, ind = tag if isinstance(tag, tuple) else (tag, None)
             if frame.index > self._emitted:
-                out.append(self._smoothed_estimate(x, frame))
+                out.append(self._smoothed_estimate(x, frame, ind))
         return out
 
     def take_late_drops(self):

@@ -107,4 +107,6 @@ def tuning_report(pipeline):
         out['ekf.repartitions'] = str(ekf.repartitions)
         out['ekf.projected_updates'] = str(ekf.nearest_frames)
         out['ekf.restarts'] = str(pipeline.ekf_restarts)
+        if pipeline.lag != 0:
+            out['ekf.smoothing_fallbacks'] = str(pipeline.smoothing_fallbacks)
     return out

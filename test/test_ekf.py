@@ -444,3 +444,36 @@ def test_smoothing_across_partition_changes(monkeypatch):
     # measured: kept 0.10 / 1.60 / 17.47 %, changed (4 times) 0.10 / 1.64 / 18.47 %
     assert n_kept == 0 and n_changed >= 3
     assert (changed <= 1.2 * kept).all(), (changed, kept)
+
+
+def test_zero_lag_ekf_over_the_c3d_walk_with_its_parameter_file():
+    """
+    Every frame out of the whole-trial smoother, restarts included. (A restart used to
+    leave the failed update in the smoother beside the restart's state, solved with the
+    restart's partition: flush raised and the bag tool wrote no output at all.)
+    """
+    walk = 'c3dorg_Sample01_Eb015pr.c3d'
+    if not (DATA / walk).is_file():
+        pytest.skip(f'no measured data at {DATA / walk} (../shared/data next to the project)')
+    pytest.importorskip('ezc3d', reason='reading C3D needs ezc3d')
+    from kc_ros.mocap_files import read_mocap
+    model = load_model(CONFIG / 'c3d_sample01_clusters_calibrated.yaml')
+    trial = read_mocap(DATA / walk).select(model.marker_names)
+    pipe = Pipeline(model, load_params(CONFIG / 'c3d_sample01_node.yaml', {'method': 'ekf'}),
+                    zero_lag=True)
+    out = []
+    for k, (tk, mk) in enumerate(zip(trial.t, trial.markers)):
+        out += pipe.push(tk, mk, tag=k)
+    out += pipe.flush()
+    assert [e.tag for e in out] == list(range(trial.n_frames))
+    assert all(e.converged for e in out)
+    # measured: 2 restarts; 6 smoothed frames before the first (35-47, where the filter
+    # was losing the subject) find no consistent frame and keep their filtered estimate
+    assert pipe.ekf_restarts <= 3 and pipe.smoothing_fallbacks <= 0.05 * len(out)
+    lost = np.array([e.point_status for e in out]) == UNRECOVERABLE
+    q = np.array([e.q for e in out])
+    ok = np.isfinite(q).all(axis=1)
+    assert ok.sum() >= 0.9 * len(out) and not lost[ok].any()
+    r = residuals(model, q[ok], np.array([e.qd for e in out])[ok],
+                  np.array([e.qdd for e in out])[ok])
+    assert r.max(axis=0).max() <= CONSISTENT, r.max(axis=0)
