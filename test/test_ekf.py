@@ -335,6 +335,17 @@ MEASURED_TRIALS = [('c3d_sample01_clusters_calibrated.yaml', 'c3dorg_Sample01_Eb
                    ('gait2392_lower_calibrated.yaml', 'opensim_gait2392_subject01_walk1.trc')]
 
 
+def c3d_walk():
+    """The c3d.org walk and its calibrated cluster model (skips without the data)."""
+    walk = 'c3dorg_Sample01_Eb015pr.c3d'
+    if not (DATA / walk).is_file():
+        pytest.skip(f'no measured data at {DATA / walk} (../shared/data next to the project)')
+    pytest.importorskip('ezc3d', reason='reading C3D needs ezc3d')
+    from kc_ros.mocap_files import read_mocap
+    model = load_model(CONFIG / 'c3d_sample01_clusters_calibrated.yaml')
+    return model, read_mocap(DATA / walk).select(model.marker_names)
+
+
 @pytest.mark.parametrize('model_file, walk', MEASURED_TRIALS)
 def test_ekf_follows_a_measured_walk_consistently(model_file, walk):
     if not (DATA / walk).is_file():
@@ -389,14 +400,8 @@ def test_diagnostics_of_a_pipeline_still_calibrating(fourbar):
 
 
 def test_ekf_down_weights_the_mistracked_c3d_marker():
-    walk = 'c3dorg_Sample01_Eb015pr.c3d'
-    if not (DATA / walk).is_file():
-        pytest.skip(f'no measured data at {DATA / walk} (../shared/data next to the project)')
-    pytest.importorskip('ezc3d', reason='reading C3D needs ezc3d')
-    from kc_ros.mocap_files import read_mocap
     from kc_ros.pipeline import DOWNWEIGHTED
-    model = load_model(CONFIG / 'c3d_sample01_clusters_calibrated.yaml')
-    trial = read_mocap(DATA / walk).select(model.marker_names)
+    model, trial = c3d_walk()
     # the shipped parameter file's threshold; fixed noise values (the ones 'auto' chooses)
     pipe = Pipeline(model, params({'method': 'ekf', 'outliers.threshold': 0.015,
                                    'kalman.measurement_noise': 0.004165,
@@ -452,13 +457,7 @@ def test_zero_lag_ekf_over_the_c3d_walk_with_its_parameter_file():
     leave the failed update in the smoother beside the restart's state, solved with the
     restart's partition: flush raised and the bag tool wrote no output at all.)
     """
-    walk = 'c3dorg_Sample01_Eb015pr.c3d'
-    if not (DATA / walk).is_file():
-        pytest.skip(f'no measured data at {DATA / walk} (../shared/data next to the project)')
-    pytest.importorskip('ezc3d', reason='reading C3D needs ezc3d')
-    from kc_ros.mocap_files import read_mocap
-    model = load_model(CONFIG / 'c3d_sample01_clusters_calibrated.yaml')
-    trial = read_mocap(DATA / walk).select(model.marker_names)
+    model, trial = c3d_walk()
     pipe = Pipeline(model, load_params(CONFIG / 'c3d_sample01_node.yaml', {'method': 'ekf'}),
                     zero_lag=True)
     out = []
