@@ -160,11 +160,18 @@ def fourbar_table(pattern, seeds, model=None, log=None):
             per.setdefault(f'KCP Newmark oracle on {name} (grid, truth)', []).append(
                 allsc + [np.nan])
             oracle_settings.append(f'{name} seed {seed}: {fc:g} Hz / {z:g}')
+    rows.update(_mean_rows(per))
+    return rows, oracle_settings
+
+
+def _mean_rows(per):
+    """Per label: means over the seeds of eta q, qd, qdd, the ratios to the paper, lag, ms."""
     paper = np.mean(per['KCP Newmark (3.5, 40) [paper]'], axis=0)
+    rows = {}
     for label, vals in per.items():
         v = np.mean(vals, axis=0)
         rows[label] = [v[0], v[1], v[2], v[1] / paper[1], v[2] / paper[2], v[3], v[4]]
-    return rows, oracle_settings
+    return rows
 
 
 def chain_runs():
@@ -195,12 +202,7 @@ def chain_table(seeds, duration=2.0, noise=0.002):
         bw, _, ms = butterworth_kcp(model, t, markers)
         per.setdefault('Butterworth zero-lag + KCP [field]', []).append(
             _scores(true, tuple(bw), t) + [ms])
-    paper = np.mean(per['KCP Newmark (3.5, 40) [paper]'], axis=0)
-    rows = {}
-    for label, vals in per.items():
-        v = np.mean(vals, axis=0)
-        rows[label] = [v[0], v[1], v[2], v[1] / paper[1], v[2] / paper[2], v[3], v[4]]
-    return rows
+    return _mean_rows(per)
 
 
 def gait_tables(data, log=print):

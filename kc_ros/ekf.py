@@ -317,17 +317,21 @@ class ModelEKF:
 
     def sensitivity(self, q, ind):
         """T = dq/dz at a consistent q, shape (n_coords, k): T[ind] = I, Phi_q T = 0."""
-        J = self._jacobian(q)
+        return self._sensitivity(self._jacobian(q), ind)[0]
+
+    def _sensitivity(self, J, ind):
+        """T from Phi_q, and the LU of the dependent block (None if none or singular)."""
         dep, rows = self._blocks(ind, J)
-        T = np.zeros((q.size, ind.size))
+        T = np.zeros((J.shape[1], ind.size))
         T[ind, np.arange(ind.size)] = 1.0
+        lu = None
         if dep.size:
             lu = self._factor(J, dep, rows)
             if lu is not None:
                 T[dep] = -scipy.linalg.lu_solve(lu, J[np.ix_(rows, ind)], check_finite=False)
             else:     # a singular block (the partition is changed next): least norm
                 T[dep] = -np.linalg.lstsq(J[:, dep], J[:, ind], rcond=None)[0]
-        return T
+        return T, lu
 
     def _scales(self, T):
         """How far the markers move per unit of each independent coordinate (>= tiny)."""
@@ -482,11 +486,14 @@ class ModelEKF:
     def _adopt(self, ind, q, T=None):
         """Make ``ind`` the partition at the consistent q (T = dq/dz there, if known)."""
         self.ind = ind
-        self.T = self.sensitivity(q, ind) if T is None else T
-        self._t_size = np.abs(self.T).max()
         J = self._jacobian(q)
         dep, rows = self._blocks(ind, J)
-        lu = self._factor(J, dep, rows) if dep.size else None
+        if T is None:
+            T, lu = self._sensitivity(J, ind)
+        else:
+            lu = self._factor(J, dep, rows) if dep.size else None
+        self.T = T
+        self._t_size = np.abs(T).max()
         self._rcond0 = self._rcond(lu, J, dep, rows) if lu is not None else 1.0
         self._q_per = self.process_noise / self._scales(self.T) ** 2
 
