@@ -39,10 +39,10 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'kc_node = kc_ros.node:main',
-            'kc_bag = kc_ros.bag:main',
-            'kc_benchmark = kc_ros.study:main',
-            'kc_compare = kc_ros.comparison:main',
+            'kc_node = kc_ros.ros.node:main',
+            'kc_bag = kc_ros.bag.cli:main',
+            'kc_benchmark = kc_ros.studies.study:main',
+            'kc_compare = kc_ros.studies.comparison:main',
         ],
     },
 )

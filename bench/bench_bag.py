@@ -1,5 +1,5 @@
 """
-Throughput and memory of ``kc_bag process`` (kc_ros.offline.process).
+Throughput and memory of ``kc_bag process`` (kc_ros.process_bag).
 
 * frames per second of ``process`` on a long four-bar bag (``--frames``, default
   100 000, made with ``kc_bag fourbar --duration``), and where a frame's time goes
@@ -29,13 +29,17 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from kc_ros import offline  # noqa: E402
-from kc_ros.bagio import BagReader, BagWriter  # noqa: E402
-from kc_ros.conversions import markers_from_cloud, stamp_to_ns, stamp_to_sec  # noqa: E402
-from kc_ros.model import calibrate, load_model, save_model  # noqa: E402
-from kc_ros.mocap_files import read_mocap  # noqa: E402
-from kc_ros.params import config_dirs, config_path, load_params  # noqa: E402
-from kc_ros.pipeline import Pipeline  # noqa: E402
+from kc_ros.io.cdr import cloud_from_cdr, FrameEncoder  # noqa: E402
+from kc_ros.bag.common import OUTPUT_TOPICS  # noqa: E402
+from kc_ros.bag.fourbar import fourbar  # noqa: E402
+from kc_ros.bag.mocap_import import import_mocap  # noqa: E402
+from kc_ros.bag.process import process as process_bag  # noqa: E402
+from kc_ros.io.bagio import BagReader, BagWriter  # noqa: E402
+from kc_ros.ros.conversions import markers_from_cloud, stamp_to_ns, stamp_to_sec  # noqa: E402
+from kc_ros.core.model import calibrate, load_model, save_model  # noqa: E402
+from kc_ros.io.mocap_files import read_mocap  # noqa: E402
+from kc_ros.core.params import config_dirs, config_path, load_params  # noqa: E402
+from kc_ros.core.pipeline import Pipeline  # noqa: E402
 
 PARAMS = ROOT / 'config' / 'kc_node.yaml'
 DATA = ROOT.parent / 'shared' / 'data'
@@ -58,10 +62,10 @@ def child(argv):
     """
     warmup, in_path, out_path = argv
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    offline.process(warmup, out_path, params=PARAMS, force=True, progress=False)
+    process_bag(warmup, out_path, params=PARAMS, force=True, progress=False)
     rss_warm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     cpu = time.process_time()
-    summary = offline.process(in_path, out_path, params=PARAMS, force=True, progress=False)
+    summary = process_bag(in_path, out_path, params=PARAMS, force=True, progress=False)
     cpu = time.process_time() - cpu
     print(json.dumps({'frames': summary.frames_in, 'wall_s': summary.wall_s, 'cpu_s': cpu,
                       'fps': summary.frames_per_second, 'rss_start_kib': rss,
@@ -80,7 +84,7 @@ def run_child(warmup, in_path, out_path):
 
 def make_fourbar(path, frames):
     start = time.perf_counter()
-    offline.fourbar(path, 'gaussian', seed=0, duration=(frames - 1) * 0.01, force=True)
+    fourbar(path, 'gaussian', seed=0, duration=(frames - 1) * 0.01, force=True)
     return time.perf_counter() - start
 
 
@@ -110,7 +114,7 @@ def breakdown(path, n_limit=20000):
         out['write copies (all topics)'] = time.perf_counter() - start
     Path(path).with_suffix('.copy.mcap').unlink()
     start = time.perf_counter()
-    clouds = [offline.cloud_from_cdr(data) for _, data, _, _ in frames]
+    clouds = [cloud_from_cdr(data) for _, data, _, _ in frames]
     out['parse cloud CDR (fast path)'] = time.perf_counter() - start
     start = time.perf_counter()
     for _, data, _, _ in frames:
@@ -126,7 +130,7 @@ def breakdown(path, n_limit=20000):
     start = time.perf_counter()
     estimates = [pipe.step(stamp_to_sec(c), m) for c, m in zip(clouds, markers)]
     out['Pipeline.step'] = time.perf_counter() - start
-    enc = offline.FrameEncoder(model)
+    enc = FrameEncoder(model)
     start = time.perf_counter()
     encoded = []
     for c, e in zip(clouds, estimates):
@@ -136,9 +140,9 @@ def breakdown(path, n_limit=20000):
                         enc.trajectory(head, e.q, e.qd, e.qdd), enc.joint_state(head, e.q, e.qd)))
     out['encode 5 outputs'] = time.perf_counter() - start
     with BagWriter(Path(path).with_suffix('.out.mcap'), force=True) as writer:
-        for topic, msg_type in offline.OUTPUT_TOPICS.items():
+        for topic, msg_type in OUTPUT_TOPICS.items():
             writer.add_topic(topic, msg_type)
-        names = list(offline.OUTPUT_TOPICS)[:5]
+        names = list(OUTPUT_TOPICS)[:5]
         start = time.perf_counter()
         for k, blobs in enumerate(encoded):
             for topic, blob in zip(names, blobs):
@@ -155,7 +159,7 @@ def gait(tmp):
         return [f'gait: {WALK} not found; skipped']
     bag = tmp / 'walk_all.mcap'
     start = time.perf_counter()
-    trial = offline.import_mocap(WALK, bag, force=True)
+    trial = import_mocap(WALK, bag, force=True)
     lines.append(f'gait: import {WALK.name}: {trial.n_frames} frames x {trial.n_markers} '
                  f'markers in {time.perf_counter() - start:.3f} s')
     models = []
@@ -181,11 +185,11 @@ def gait(tmp):
                    'static trial)', leg_file))
     for label, model_file in models:
         leg_bag = tmp / 'walk_model.mcap'
-        offline.import_mocap(WALK, leg_bag, model=model_file, force=True)
+        import_mocap(WALK, leg_bag, model=model_file, force=True)
         runs = []
         for _ in range(5):
-            s = offline.process(leg_bag, tmp / 'walk_out.mcap', params=PARAMS,
-                                model=model_file, force=True, progress=False)
+            s = process_bag(leg_bag, tmp / 'walk_out.mcap', params=PARAMS,
+                            model=model_file, force=True, progress=False)
             runs.append(s)
         best = max(r.frames_per_second for r in runs[1:])
         lines.append(f'gait: {label}: {runs[0].frames_in} frames, {best:,.0f} frames/s '

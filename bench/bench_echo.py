@@ -57,7 +57,7 @@ def drive(cmd, rate, frames, domain):
     from std_msgs.msg import Header
     from trajectory_msgs.msg import JointTrajectory
 
-    from kc_ros.conversions import cloud_from_points, stamp_from_ns, stamp_to_ns
+    from kc_ros.ros.conversions import cloud_from_points, stamp_from_ns, stamp_to_ns
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.DEVNULL)
     context = rclpy.context.Context()
@@ -111,7 +111,7 @@ def main(argv=None):
         return 0
     domain = 150 + os.getpid() % 30
     runs = (('rclpy echo (no processing)', [sys.executable, __file__, '--echo']),
-            ('kc_node, four-bar', [sys.executable, '-m', 'kc_ros.node', '--ros-args',
+            ('kc_node, four-bar', [sys.executable, '-m', 'kc_ros.ros.node', '--ros-args',
                                    '--params-file', str(ROOT / 'config' / 'kc_node.yaml')]))
     print(f'{args.frames} frames at {args.rate:g} Hz; latency = publication to reception')
     for label, cmd in runs:

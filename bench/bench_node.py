@@ -55,10 +55,10 @@ def _env(domain):
 def trial_markers(kind, rate, seconds):
     """Marker frames (n, n_markers, 3) sampled at `rate` for `seconds`."""
     if kind == 'fourbar':
-        from kc_ros.benchmark import make_fourbar_trial
+        from kc_ros.studies.benchmark import make_fourbar_trial
         _, markers = make_fourbar_trial('gaussian', duration=seconds, h=1.0 / rate)
         return np.concatenate([markers, np.zeros(markers.shape[:2] + (1,))], axis=2)
-    from kc_ros.synthetic import chain_trial
+    from kc_ros.studies.synthetic import chain_trial
     return chain_trial(duration=seconds, rate=rate, noise=0.002)[1]
 
 
@@ -67,7 +67,7 @@ def publish(kind, rate, seconds, domain, out):
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header
 
-    from kc_ros.conversions import cloud_from_points, stamp_from_ns
+    from kc_ros.ros.conversions import cloud_from_points, stamp_from_ns
     markers = trial_markers(kind, rate, WARMUP + seconds)
     context = Context()
     rclpy.init(context=context, domain_id=domain)
@@ -153,7 +153,7 @@ def run_model(label, kind, model_path, rates, seconds, domain, qos_depth=10, par
     env = _env(domain)
     log = tempfile.TemporaryFile('w+')   # not a pipe: a full pipe would block the node
     node = subprocess.Popen(
-        [sys.executable, '-m', 'kc_ros.node', '--ros-args', '--params-file',
+        [sys.executable, '-m', 'kc_ros.ros.node', '--ros-args', '--params-file',
          str(ROOT / 'config' / 'kc_node.yaml'), '-p', f'model:={model_path}', '-p',
          'diagnostics_period:=0.25', '-p', f'qos_depth:={qos_depth}',
          *[a for p in params for a in ('-p', p)]], env=env, stderr=log)
@@ -224,10 +224,10 @@ def main(argv=None):
     if not chain.is_file():
         print(f'{chain} not found: skipping the 40-marker 3D model')
     else:
-        from kc_ros.synthetic import chain_model_dict
+        from kc_ros.studies.synthetic import chain_model_dict
         names = load_model(chain).marker_names
         if list(names) != chain_model_dict()['markers']:
-            print(f'{chain}: its markers are not those of kc_ros.synthetic: skipping it')
+            print(f'{chain}: its markers are not those of kc_ros.studies.synthetic: skipping it')
         else:
             models.append((f'{chain.stem} ({len(names)} markers, 3D)', 'chain', str(chain)))
     print(f'{os.cpu_count()} CPUs; {args.seconds:g} s per rate after {WARMUP:g} s warm-up; '

@@ -21,9 +21,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kc_ros import config_path, load_model, load_params, Pipeline  # noqa: E402
-from kc_ros.benchmark import make_fourbar_trial  # noqa: E402
-from kc_ros.kalman import process_noise_from_cutoff  # noqa: E402
-from kc_ros.synthetic import chain_model, chain_trial  # noqa: E402
+from kc_ros.studies.benchmark import make_fourbar_trial  # noqa: E402
+from kc_ros.core.kalman import process_noise_from_cutoff  # noqa: E402
+from kc_ros.studies.synthetic import chain_model, chain_trial  # noqa: E402
 
 
 def time_steps(model, params, t, markers, repeats):

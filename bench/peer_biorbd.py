@@ -1,10 +1,11 @@
 """
-Side-by-side of kc_ros and biorbd's marker Kalman filter on the planar leg of kc_ros.openchain.
+Side-by-side of kc_ros and biorbd's marker Kalman filter on the planar leg of
+kc_ros.studies.openchain.
 
 For each seed, a noisy trial of the open chain (pelvis x, y, tilt; hip; knee) goes
 through the kc_ros runs (kcp with the Newmark defaults and with cut-off frequencies) and
 through ``biorbd.KalmanReconsMarkers`` at a sweep of noise factors, of which the best is
-shown. Scores are eta (percent, kc_ros.metrics) per joint coordinate, averaged over the
+shown. Scores are eta (percent, kc_ros.core.metrics) per joint coordinate, averaged over the
 five, after the first 0.5 s; lags are effective lags; times are wall clock per frame.
 
     python bench/peer_biorbd.py [--seeds 0 1] [--sigma 0.005] [--methods ekf] [--sweep]
@@ -19,8 +20,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kc_ros import KcError, load_params  # noqa: E402
-from kc_ros.metrics import format_eta_table  # noqa: E402
-from kc_ros.openchain import compare_with_biorbd, PEER_COLUMNS  # noqa: E402
+from kc_ros.core.metrics import format_eta_table  # noqa: E402
+from kc_ros.studies.openchain import compare_with_biorbd, PEER_COLUMNS  # noqa: E402
 
 
 def kc_runs(cutoffs, methods):

@@ -24,8 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kc_ros import calibrate, config_path, load_model, load_params, Pipeline  # noqa: E402
-from kc_ros.mocap_files import read_mocap  # noqa: E402
-from kc_ros.pipeline import DOWNWEIGHTED, MEASURED, RECONSTRUCTED, UNRECOVERABLE  # noqa: E402
+from kc_ros.io.mocap_files import read_mocap  # noqa: E402
+from kc_ros.core.pipeline import DOWNWEIGHTED, MEASURED, RECONSTRUCTED, UNRECOVERABLE  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / 'shared' / 'data'
 TRIALS = (

@@ -16,10 +16,10 @@ import os
 for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
 
-from kc_ros.errors import BagError, FrameError, KcError, ModelError, ParamError  # noqa: E402
-from kc_ros.model import calibrate, load_model, Model  # noqa: E402
-from kc_ros.params import config_path, load_params, Params  # noqa: E402
-from kc_ros.pipeline import Estimate, Pipeline, Trajectory  # noqa: E402
+from kc_ros.core.errors import BagError, FrameError, KcError, ModelError, ParamError  # noqa: E402
+from kc_ros.core.model import calibrate, load_model, Model  # noqa: E402
+from kc_ros.core.params import config_path, load_params, Params  # noqa: E402
+from kc_ros.core.pipeline import Estimate, Pipeline, Trajectory  # noqa: E402
 
 __all__ = ['BagError', 'calibrate', 'config_path', 'Estimate', 'FrameError', 'KcError',
            'load_model', 'load_params', 'Model', 'ModelError', 'Params', 'ParamError',

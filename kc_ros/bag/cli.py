@@ -1,0 +1,137 @@
+"""
+kc_bag: offline tools for ROS 2 MCAP bags of kc_ros (DESIGN.md, Bag tool).
+
+Subcommands: one module of `kc_ros.bag` each (process, fourbar, score, info, import
+(`mocap_import`), calibrate, plot, replay, record); this one parses the command line.
+Errors of the input (a `KcError`) print one line to stderr and exit with status 2; an
+interrupt exits with 130; `process` exits with 1 if a frame failed with an internal
+error (the output is written, as the node keeps running).
+"""
+
+import argparse
+import importlib
+import sys
+
+from kc_ros.core.errors import KcError
+from kc_ros.studies.benchmark import PATTERNS
+
+EPILOG = ('Exit status: 0 success, 1 process: internal error in some frame, 2 bad input '
+          '(message on stderr), 130 interrupted.')
+
+
+def _parser():
+    ap = argparse.ArgumentParser(prog='kc_bag', description=__doc__.split('\n\n')[0],
+                                 epilog=EPILOG)
+    sub = ap.add_subparsers(dest='command', required=True, metavar='COMMAND')
+
+    p = sub.add_parser('process', help='run the pipeline over a bag (the node, offline)')
+    p.add_argument('input', metavar='IN', help='input bag (.mcap)')
+    p.add_argument('output', metavar='OUT', help='output bag: input topics plus the outputs')
+    p.add_argument('--params', metavar='FILE',
+                   help='ROS parameters file (config/kc_node.yaml); defaults if omitted')
+    p.add_argument('--model', metavar='FILE', help='model file (overrides the model parameter)')
+    p.add_argument('--input-topic', default='/markers', help='PointCloud2 topic (/markers)')
+    p.add_argument('--zero-lag', action='store_true',
+                   help='smooth the whole trial both ways (RTS) before the projection')
+    p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                   help='override one parameter (ROS style, e.g. -p method:=ekf); repeatable')
+    p.add_argument('--force', action='store_true', help='overwrite OUT')
+    p.add_argument('--progress', action=argparse.BooleanOptionalAction, default=None,
+                   help='progress bar on stderr (default: when stderr is a terminal)')
+
+    p = sub.add_parser('fourbar', help='the four-bar benchmark as a bag, with ground truth')
+    p.add_argument('output', metavar='OUT')
+    p.add_argument('--noise', choices=PATTERNS, required=True, help='corruption pattern')
+    p.add_argument('--seed', type=int, default=0, help='seed of the corruption (0)')
+    p.add_argument('--duration', type=float, default=2.0, help='seconds (2: 201 frames)')
+    p.add_argument('--frame-id', default='world')
+    p.add_argument('--force', action='store_true', help='overwrite OUT')
+
+    p = sub.add_parser('score', help='eta (%%) of /consistent/coordinates against the truth')
+    p.add_argument('input', metavar='OUT', help='a processed four-bar bag')
+    p.add_argument('--json', action='store_true', help='print JSON')
+
+    p = sub.add_parser('info', help='topics, types, counts, duration, rate')
+    p.add_argument('input', metavar='FILE')
+    p.add_argument('--json', action='store_true', help='print JSON')
+
+    p = sub.add_parser('import', help='TRC or C3D file to a bag of /markers')
+    p.add_argument('source', metavar='FILE', help='.trc or .c3d')
+    p.add_argument('output', metavar='OUT')
+    p.add_argument('--model', metavar='M', help="the model's markers by name, in model order")
+    p.add_argument('--frame-id', default='world')
+    p.add_argument('--topic', default='/markers')
+    p.add_argument('--force', action='store_true', help='overwrite OUT')
+
+    p = sub.add_parser('plot', help='raw vs consistent kinematics and segment errors (PNG)')
+    p.add_argument('input', metavar='FILE', help='a processed bag')
+    p.add_argument('--coordinates', nargs='+', required=True, metavar='NAME',
+                   help='coordinate names, e.g. P1.x crank')
+    p.add_argument('-o', '--output', required=True, metavar='FIG.png')
+    p.add_argument('--model', metavar='FILE', help='the model the bag was processed with')
+    p.add_argument('--params', metavar='FILE', help='parameters file naming the model')
+    p.add_argument('--input-topic', default='/markers')
+
+    p = sub.add_parser('calibrate', help='fill a model\'s open lengths from a static trial')
+    p.add_argument('input', metavar='STATIC', help='a bag of /markers (kc_bag import), TRC or C3D')
+    p.add_argument('--model', required=True, metavar='M', help='model file with open lengths')
+    p.add_argument('-o', '--output', required=True, metavar='M_calibrated.yaml')
+    p.add_argument('--input-topic', default='/markers')
+    p.add_argument('--frames', type=int, metavar='N', help='use only the first N frames')
+    p.add_argument('--force', action='store_true', help='overwrite the output')
+
+    p = sub.add_parser('replay', help='publish a bag with its recorded timing')
+    p.add_argument('input', metavar='IN')
+    p.add_argument('--rate', type=float, default=1.0, help='speed factor (1)')
+    p.add_argument('--loop', action='store_true', help='start again at the end')
+    p.add_argument('--topics', nargs='+', metavar='TOPIC', help='only these topics')
+    p.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
+                   help='wait up to S seconds for a subscriber on every topic first')
+    p.add_argument('--delay', type=float, default=0.0, metavar='S',
+                   help='then wait S seconds more before the first message')
+
+    p = sub.add_parser('record', help='record topics of the live graph to a bag')
+    p.add_argument('output', metavar='OUT')
+    p.add_argument('--topics', nargs='+', required=True, metavar='TOPIC')
+    p.add_argument('--duration', type=float, metavar='S', help='stop after S seconds')
+    p.add_argument('--force', action='store_true', help='overwrite OUT')
+    return ap
+
+
+VERBS = {'process': 'process', 'fourbar': 'fourbar', 'score': 'score', 'info': 'info',
+         'import': 'mocap_import', 'plot': 'plot', 'calibrate': 'calibrate',
+         'replay': 'replay', 'record': 'record'}
+
+
+def _run(args):
+    """Run the verb's module (imported on use: replay and record need an rclpy graph)."""
+    module = importlib.import_module(f'kc_ros.bag.{VERBS[args.command]}')
+    return module.run(args)
+
+
+def main(argv=None):
+    """
+    Run kc_bag with ``argv`` (default ``sys.argv[1:]``); return the exit status.
+
+    Returns
+    -------
+    int
+        0 on success, 2 on bad input or usage, 130 if interrupted.
+
+    """
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:   # --help (0) or a usage error (2, message printed)
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        return _run(args)
+    except KcError as exc:
+        print(f'kc_bag {args.command}: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f'kc_bag {args.command}: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,348 @@
+"""
+``kc_bag process``: the node's pipeline over every frame of a bag, outputs written beside
+the input (DESIGN.md, Bag tool). Bags are streamed, never loaded whole.
+"""
+
+from dataclasses import dataclass, field
+import math
+from pathlib import Path
+import sys
+import time
+
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import PointCloud2
+
+from kc_ros.bag.common import (CLOUD, INPUT_TOPIC, NODE_NAME, OUTPUT_TOPICS, absolute_topic,
+                               as_model, as_params, Progress)
+from kc_ros.core.errors import BagError, FrameError
+from kc_ros.core.pipeline import Pipeline
+from kc_ros.core.stats import frame_reason, FrameStats, tuning_report
+from kc_ros.io.bagio import BagReader, BagWriter
+from kc_ros.io.cdr import _Cloud, cloud_from_cdr, FrameEncoder
+from kc_ros.ros.conversions import (diagnostics_from_stats, markers_from_cloud, NS_PER_S,
+                                    stamp_from_ns, stamp_to_ns, stamp_to_sec)
+
+
+@dataclass
+class ProcessSummary:
+    """
+    What `process` did.
+
+    Attributes
+    ----------
+    frames_in, frames_out : int
+        Messages of the input topic, and frames that gave outputs.
+    dropped : dict
+        Reason -> count of dropped frames; ``first_drops`` reason -> the first
+        message and its stamp.
+    wall_s : float
+        Wall time of the frame loop, seconds.
+    worst_residual : float
+        Largest position-constraint residual ||Phi(q)|| of any frame.
+    worst_residual_stamp_ns : int or None
+    messages_copied : int
+        Input messages copied to the output (all topics).
+    replaced : int
+        Input messages on output topic names, not copied (re-processing).
+    not_converged : int
+        Frames whose projection did not converge.
+    tuned : dict
+        The 'auto' values chosen and what was measured to choose them.
+    lag : str
+        'causal', 'lag N frames' or 'zero lag'.
+    filter_events : dict
+        ``method: ekf``: partition changes, projected updates and restarts of the filter.
+
+    """
+
+    input: str
+    output: str
+    input_topic: str
+    frames_in: int = 0
+    frames_out: int = 0
+    dropped: dict = field(default_factory=dict)
+    first_drops: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    worst_residual: float = 0.0
+    worst_residual_stamp_ns: int = None
+    messages_copied: int = 0
+    replaced: int = 0
+    not_converged: int = 0
+    diagnostics: int = 0
+    tuned: dict = field(default_factory=dict)
+    lag: str = 'causal'
+    filter_events: dict = field(default_factory=dict)
+
+    @property
+    def frames_per_second(self):
+        """Input frames per second of wall time."""
+        return self.frames_in / self.wall_s if self.wall_s > 0 else float('nan')
+
+    def format(self):
+        """Closing summary, several lines."""
+        n_drop = sum(self.dropped.values())
+        lines = [f'{self.output}: {self.frames_in} frames in ({self.input_topic}), '
+                 f'{self.frames_out} out, {n_drop} dropped',
+                 f'  wall time {self.wall_s:.3f} s, {self.frames_per_second:,.0f} frames/s']
+        for reason, count in sorted(self.dropped.items()):
+            stamp, message = self.first_drops[reason]
+            lines.append(f'  dropped {count} x {reason} (first at {stamp / 1e9:.9f} s: '
+                         f'{message})')
+        where = ('' if self.worst_residual_stamp_ns is None
+                 else f' (stamp {self.worst_residual_stamp_ns / 1e9:.9f} s)')
+        lines.append(f'  worst constraint residual ||Phi(q)|| {self.worst_residual:.3e}{where}'
+                     f'; {self.not_converged} frames not converged')
+        lines.append(f'  outputs {self.lag}')
+        if self.tuned:
+            lines.append('  auto values: ' + ', '.join(
+                f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
+                for k, v in self.tuned.items()))
+        if self.filter_events:
+            lines.append('  ekf: ' + ', '.join(f'{v} {k}' for k, v in self.filter_events.items()))
+        extra = f', {self.replaced} old output messages replaced' if self.replaced else ''
+        lines.append(f'  {self.messages_copied} input messages copied, '
+                     f'{self.diagnostics} /diagnostics written{extra}')
+        return '\n'.join(lines)
+
+
+def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC, force=False,
+            progress=None, zero_lag=False):
+    """
+    Run the node's pipeline over every frame of a bag and write the outputs beside the input.
+
+    Parameters
+    ----------
+    in_path, out_path : str or Path
+        Input bag; output bag (written to a temporary file, renamed when complete).
+    params : Params, str or Path, optional
+        The parameters (file); defaults if None.
+    model : Model, str or Path, optional
+        Overrides the ``model`` parameter.
+    input_topic : str
+        The PointCloud2 marker topic.
+    force : bool
+        Overwrite an existing ``out_path``.
+    progress : bool, optional
+        Progress bar on stderr; by default when stderr is a terminal.
+    zero_lag : bool
+        Smooth the whole trial both ways (RTS smoother for ekf, a constant-acceleration
+        RTS smoother per coordinate otherwise) before the projection; every output is
+        written after the last input frame is read.
+
+    Returns
+    -------
+    ProcessSummary
+
+    Raises
+    ------
+    KcError
+        Bad parameters or model, missing topic, existing output, or an input
+        that breaks off or is corrupt (the message names the file and where);
+        no output is left behind then.
+
+    """
+    params = as_params(params)
+    model = as_model(model, params)
+    input_topic = absolute_topic(input_topic)
+    in_path, out_path = Path(in_path), Path(out_path)
+    if in_path.resolve() == out_path.resolve():
+        raise BagError(f'{out_path}: the output must not be the input bag')
+    if input_topic in OUTPUT_TOPICS:
+        raise BagError(f'{in_path}: the input topic {input_topic} is an output topic')
+    reader = BagReader(in_path)
+    topics = reader.topics()
+    if input_topic not in topics:
+        raise BagError(f'{in_path}: no topic {input_topic}; it has {sorted(topics)}')
+    if topics[input_topic].msg_type != CLOUD:
+        raise BagError(f'{in_path}: topic {input_topic} has type '
+                       f'{topics[input_topic].msg_type}, not {CLOUD}')
+    if reader.error:
+        raise BagError(f'{reader.error}; {out_path} not written')
+    run = _Run(model, params, input_topic, zero_lag=zero_lag)
+    summary = run.summary
+    lag = params['smoother.lag_frames']
+    summary.lag = 'zero-lag (whole trial smoothed)' if zero_lag else (
+        f'{lag} frames behind (fixed-lag smoother)' if lag else 'causal')
+    summary.input, summary.output = str(in_path), str(out_path)
+    bar = Progress(topics[input_topic].message_count, enabled=progress)
+    start = time.perf_counter()
+    writer = BagWriter(out_path, force=force)
+    try:
+        for topic in topics:
+            if topic not in OUTPUT_TOPICS:
+                writer.add_channel(topic, reader.channel_info(topic))
+        for topic, msg_type in OUTPUT_TOPICS.items():
+            writer.add_topic(topic, msg_type, depth=params['qos_depth'])
+        write = writer.write_serialized
+        log_ns = 0
+        for topic, data, log_ns, publish_ns in reader.messages(decode=False):
+            if topic in OUTPUT_TOPICS:
+                summary.replaced += 1
+                continue
+            write(topic, data, log_ns, publish_ns)
+            summary.messages_copied += 1
+            if topic == input_topic:
+                for out_topic, out_data in run.frame(data, log_ns):
+                    write(out_topic, out_data, log_ns, log_ns)
+                bar.update(summary.frames_in)
+        for out_topic, out_data, log_ns in run.finish(log_ns):
+            write(out_topic, out_data, log_ns, log_ns)
+        summary.wall_s = time.perf_counter() - start
+        writer.close()
+    except BaseException as exc:
+        writer.abort()
+        bar.close()
+        if isinstance(exc, BagError) and str(exc).startswith(str(in_path)):
+            raise BagError(f'{exc}; {out_path} not written') from exc
+        raise
+    bar.close()
+    return summary
+
+
+class _Run:
+    """
+    The node's per-frame path over serialized input clouds (one stream).
+
+    ``frame(data, log_ns)`` returns the (topic, CDR bytes) to write for one
+    input message; /diagnostics come about once per ``diagnostics_period`` of
+    bag time, with the node's statistics (`kc_ros.ros.node.FrameStats`).
+
+    """
+
+    def __init__(self, model, params, input_topic, zero_lag=False):
+        self.model, self.params = model, params
+        self.pipe = Pipeline(model, params, zero_lag=zero_lag)
+        self.encoder = FrameEncoder(model)
+        self.stats = FrameStats()
+        self.period_ns = int(round(params['diagnostics_period'] * NS_PER_S))
+        self.summary = ProcessSummary('', '', input_topic)
+        self.input_topic = input_topic
+        self._diag_ns = None    # stamp of the last /diagnostics (or of the first frame)
+        self._last = None       # (stamp ns, log ns) of the last frame with outputs
+        self._since = 0         # frames with outputs since the last /diagnostics
+
+    def _drop(self, reason, exc, stamp_ns):
+        summary = self.summary
+        summary.dropped[reason] = summary.dropped.get(reason, 0) + 1
+        summary.first_drops.setdefault(reason, (stamp_ns, str(exc)))
+        self.stats.dropped[reason] = self.stats.dropped.get(reason, 0) + 1
+        return []
+
+    def frame(self, data, log_ns):
+        summary, stats = self.summary, self.stats
+        summary.frames_in += 1
+        stats.received += 1
+        msg = cloud_from_cdr(data)
+        if msg is None:
+            try:
+                full = deserialize_message(data, PointCloud2)
+            except Exception as exc:  # rclpy raises assorted types on bad CDR
+                return self._drop('undecodable', f'cannot deserialize: {exc}', log_ns)
+            stamp = full.header.stamp
+            msg = _Cloud(stamp.sec, stamp.nanosec, full.header.frame_id, full.height,
+                         full.width, tuple(full.fields), full.is_bigendian, full.point_step,
+                         full.row_step, full.data)
+        stamp_ns = stamp_to_ns(msg)   # a _Cloud has the stamp's sec and nanosec
+        try:
+            start = time.perf_counter()
+            markers = markers_from_cloud(msg, self.model.n_markers)
+            ests = self.pipe.push(stamp_to_sec(msg), markers, tag=(stamp_ns, msg.frame_id))
+            ms = 1e3 * (time.perf_counter() - start)
+        except FrameError as exc:   # CloudFormatError included
+            return self._drop(frame_reason(exc), exc, stamp_ns)
+        except Exception as exc:    # as the node: a bug must not stop the stream
+            return self._drop('internal_error', repr(exc), stamp_ns)
+        self._late_drops()
+        out = []
+        for est in ests:
+            out += self._outputs(est, ms / len(ests), log_ns)
+        return out
+
+    def _late_drops(self):
+        """Count the held frames that failed when the pipeline processed them."""
+        for (stamp_ns, _), exc in self.pipe.take_late_drops():
+            self._drop(frame_reason(exc), exc, stamp_ns)
+
+    def _outputs(self, est, ms, log_ns):
+        """The output messages of one estimate (its stamp and frame id from its tag)."""
+        summary, stats, enc = self.summary, self.stats, self.encoder
+        stamp_ns, frame_id = est.tag
+        head = enc.header(stamp_ns, frame_id)
+        out = [('/consistent/markers', enc.status_cloud(head, est.points, est.point_status)),
+               ('/consistent/velocities', enc.cloud(head, est.point_velocities)),
+               ('/consistent/accelerations', enc.cloud(head, est.point_accelerations)),
+               ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd)),
+               ('/joint_states', enc.joint_state(head, est.q, est.qd))]
+        summary.frames_out += 1
+        stats.published += 1
+        stats.frame(est, ms)
+        summary.not_converged += not est.converged
+        res, worst = float(est.residual), summary.worst_residual
+        # NaN (a failed projection) is the worst there is
+        if summary.worst_residual_stamp_ns is None or res > worst or (
+                math.isnan(res) and not math.isnan(worst)):
+            summary.worst_residual, summary.worst_residual_stamp_ns = res, stamp_ns
+        self._last = (stamp_ns, log_ns)
+        self._since += 1
+        if self._diag_ns is None:
+            self._diag_ns = stamp_ns
+        elif stamp_ns - self._diag_ns >= self.period_ns:
+            out.append(('/diagnostics', self._diagnostics(stamp_ns)))
+        return out
+
+    def _diagnostics(self, stamp_ns):
+        self._diag_ns, self._since = stamp_ns, 0
+        self.summary.diagnostics += 1
+        stats = self.stats.report(self.params['diagnostics_period'])
+        stats.update(model=self.model.name, method=self.params['method'])
+        stats.update(tuning_report(self.pipe))
+        msg = diagnostics_from_stats(stats, stamp_from_ns(stamp_ns), '/' + NODE_NAME,
+                                     self.input_topic)
+        return serialize_message(msg)
+
+    def finish(self, log_ns=None):
+        """
+        The frames still held (lag, zero-lag, tuning), then the closing /diagnostics.
+
+        Returns (topic, bytes, log ns); the held frames are logged at ``log_ns`` (the last
+        input message's).
+        """
+        out = []
+        try:
+            ests = self.pipe.flush()
+        except Exception as exc:    # as the node: a bug must not lose the bag
+            ests = []
+            self._drop('internal_error', repr(exc), self._last[0] if self._last else 0)
+        self._late_drops()
+        for est in ests:
+            out += [(t, d, log_ns) for t, d in self._outputs(est, 0.0, log_ns)]
+        self.summary.tuned = dict(self.pipe.tuned)
+        if self.pipe.ekf is not None:
+            self.summary.filter_events = {
+                'repartitions': self.pipe.ekf.repartitions,
+                'projected updates': self.pipe.ekf.nearest_frames,
+                'restarts': self.pipe.ekf_restarts}
+            if self.pipe.lag != 0:
+                self.summary.filter_events['smoothed frames that kept their filtered '
+                                           'estimate'] = self.pipe.smoothing_fallbacks
+        if not self._since:
+            return out
+        stamp_ns, last_log = self._last
+        return out + [('/diagnostics', self._diagnostics(stamp_ns), max(last_log, log_ns or 0))]
+
+
+def run(args):
+    """``kc_bag process``: exit status 1 if a frame failed with an internal error."""
+    from kc_ros.core.params import load_params, parse_override
+    params = args.params
+    if args.param:
+        params = load_params(params, dict(parse_override(o) for o in args.param))
+    summary = process(args.input, args.output, params=params, model=args.model,
+                      input_topic=args.input_topic, force=args.force, progress=args.progress,
+                      zero_lag=args.zero_lag)
+    print(summary.format())
+    if summary.dropped.get('internal_error'):
+        print(f'kc_bag process: {summary.dropped["internal_error"]} frames failed with an '
+              'internal error (a bug; see the summary)', file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,112 @@
+"""
+Counters of a marker stream for /diagnostics, shared by the node and the bag tool.
+
+No ROS import: `report` returns the ordered key-values that
+`kc_ros.ros.conversions.diagnostics_from_stats` turns into a DiagnosticArray.
+"""
+
+import math
+
+import numpy as np
+
+from kc_ros.core.pipeline import DOWNWEIGHTED, RECONSTRUCTED, UNRECOVERABLE
+
+# Drop reasons always listed in /diagnostics (`kc_ros.core.errors.FrameError.reason`)
+REASONS = ('point_count', 'fields', 'datatype', 'endianness', 'layout', 'truncated',
+           'time', 'shape', 'all_missing', 'stamp_order', 'calibrating', 'smoother',
+           'internal_error')
+
+
+def frame_reason(exc):
+    """One-word reason of a dropped frame (``FrameError.reason``; 'frame' otherwise)."""
+    return getattr(exc, 'reason', None) or 'frame'
+
+
+class FrameStats:
+    """Counters of the stream since the node started, published on /diagnostics."""
+
+    def __init__(self):
+        self.received = self.published = self.missed = self.restarts = self.changes = 0
+        self.n_ok = self.not_converged = self.iterations_sum = self.downweighted = 0
+        self.dropped = dict.fromkeys(REASONS, 0)
+        self.last, self._seq, self.reported = None, None, (0, 0)   # (drops, errors) reported
+        self.res_max, self.ms_sum, self.ms_max = [0.0] * 3, 0.0, 0.0
+
+    def sequence(self, seq):
+        """
+        Count frames lost in transport or discarded by the full queue: sequence number gaps.
+
+        Neither rclpy nor Fast DDS report the queue's discards. One publisher per topic is
+        assumed (a number that goes back restarts the count); None (unsupported) is ignored.
+
+        """
+        if seq is not None and self._seq is not None and seq > self._seq:
+            self.missed += seq - self._seq - 1
+        self._seq = seq if seq is not None else self._seq
+
+    def frame(self, est, ms):
+        """Account one processed frame (its `Estimate`, compute time in ms)."""
+        res = (est.residual, est.velocity_residual, est.acceleration_residual)
+        self.res_max = [max(m, r) if math.isfinite(r) else m for m, r in zip(self.res_max, res)]
+        status = est.point_status
+        self.last = (res, int(est.iterations), ms, int(np.sum(status == RECONSTRUCTED)),
+                     int(np.sum(status == UNRECOVERABLE)))
+        self.downweighted += int(np.sum(status == DOWNWEIGHTED))
+        self.n_ok, self.iterations_sum = self.n_ok + 1, self.iterations_sum + est.iterations
+        self.not_converged += not est.converged
+        self.restarts += bool(est.restarted)
+        self.ms_sum, self.ms_max = self.ms_sum + ms, max(self.ms_max, ms)
+
+    def report(self, period):
+        """Ordered statistics for `diagnostics_from_stats` (level, message, key-values)."""
+        n_drop, n_err = sum(self.dropped.values()), self.dropped['internal_error']
+        new_drop, new_err = n_drop - self.reported[0], n_err - self.reported[1]
+        self.reported = (n_drop, n_err)
+        level, message = 'OK', 'processing' if self.received else 'waiting for markers'
+        if new_err or new_drop:
+            level = 'ERROR' if new_err else 'WARN'
+            message = f'{new_drop} frame(s) dropped in the last {period:g} s ({new_err} internal)'
+        stats = {'level': level, 'message': message, 'frames_received': self.received,
+                 'frames_published': self.published, 'frames_dropped': n_drop,
+                 'frames_missed': self.missed}
+        stats.update({f'dropped.{k}': v for k, v in self.dropped.items()})
+        res, its, ms, n_rec, n_unr = self.last or ((math.nan,) * 3, 0, math.nan, 0, 0)
+        for i, kind in enumerate(('position', 'velocity', 'acceleration')):
+            stats[f'residual.{kind}.last'] = f'{res[i]:.3e}'
+            stats[f'residual.{kind}.max'] = f'{self.res_max[i]:.3e}'
+        n = max(self.n_ok, 1)
+        stats.update({'iterations.last': its, 'iterations.mean': f'{self.iterations_sum / n:.3f}',
+                      'not_converged': self.not_converged, 'compute_ms.last': f'{ms:.3f}',
+                      'compute_ms.mean': f'{self.ms_sum / n:.3f}',
+                      'compute_ms.max': f'{self.ms_max:.3f}', 'points.reconstructed': n_rec,
+                      'points.unrecoverable': n_unr,
+                      'samples.downweighted': self.downweighted,
+                      'smoother_restarts': self.restarts,
+                      'parameter_changes': self.changes})
+        return stats
+
+
+def tuning_report(pipeline):
+    """Key-values of the pipeline's lag and of the 'auto' values it chose, for /diagnostics."""
+    lag = 'zero' if pipeline.lag is None else str(pipeline.lag)
+    out = {'lag_frames': lag}
+    if pipeline.auto:
+        out['auto'] = ', '.join(pipeline.auto)
+        if pipeline.tuned:
+            out['auto.state'] = 'chosen'
+        elif pipeline.searching:
+            out['auto.state'] = f'choosing ({pipeline.held} frames held)'
+        else:
+            out['auto.state'] = f'holding frames ({pipeline.held} of {pipeline.tuning_frames})'
+    for key, value in pipeline.tuned.items():
+        out[f'auto.{key}'] = f'{value:.6g}' if isinstance(value, float) else str(value)
+    ekf = pipeline.ekf
+    if ekf is not None:
+        # How often the filter changed its independent coordinates, had to project its
+        # update, or lost the model and restarted from the markers.
+        out['ekf.repartitions'] = str(ekf.repartitions)
+        out['ekf.projected_updates'] = str(ekf.nearest_frames)
+        out['ekf.restarts'] = str(pipeline.ekf_restarts)
+        if pipeline.lag != 0:
+            out['ekf.smoothing_fallbacks'] = str(pipeline.smoothing_fallbacks)
+    return out
