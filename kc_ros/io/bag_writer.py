@@ -1,0 +1,155 @@
+"""
+Write ROS 2 MCAP bags the way rosbag2 (Jazzy, storage ``mcap``) writes them.
+
+Profile ``ros2``; per type a schema with encoding ``ros2msg`` holding rosbag2's full
+definition text (`kc_ros.io.bag_types.message_definition`); per topic a channel with
+encoding ``cdr`` and the ``offered_qos_profiles`` YAML ``ros2 bag play`` reads
+(`kc_ros.io.qos.qos_yaml`); zstd chunks. CDR comes from ``rclpy.serialization``, the
+container from the ``mcap`` package.
+"""
+
+import json
+import os
+from pathlib import Path
+
+from mcap import __version__ as _mcap_version
+from mcap.writer import CompressionType, Writer
+from rclpy.serialization import serialize_message
+
+from kc_ros.core.errors import BagError
+from kc_ros.io.bag_types import ChannelInfo, interface_file, message_definition, type_name
+from kc_ros.io.qos import qos_yaml
+
+
+class BagWriter:
+    """
+    Write a ROS 2 MCAP bag to a hidden temporary file beside ``path``, renamed on close.
+
+    As a context manager, an exception inside the ``with`` removes the temporary
+    file and leaves ``path`` untouched. An existing ``path`` is refused unless
+    ``force``. ``compression``: 'zstd' (rosbag2's default), 'lz4' or 'none';
+    ``chunk_size`` in bytes (rosbag2's default 768 KiB).
+
+    """
+
+    def __init__(self, path, *, force=False, compression='zstd', chunk_size=768 * 1024):
+        kinds = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
+                 'none': CompressionType.NONE}
+        if compression not in kinds:
+            raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
+        self.path, self._force = Path(path), force
+        self._check_target()
+        self._tmp = self.path.with_name(f'.{self.path.name}.{os.getpid()}.partial')
+        try:
+            self._file = open(self._tmp, 'wb')
+        except OSError as exc:
+            raise BagError(f'{self.path}: cannot write: {exc.strerror or exc}') from exc
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=kinds[compression])
+        self._writer.start(profile='ros2', library=f'kc_ros bagio; mcap-python {_mcap_version}')
+        self._schemas = {}   # (name, encoding, data) -> schema id
+        self._channels = {}  # topic -> [channel id, type name, next sequence number]
+        self._open = True
+
+    def _check_target(self):
+        if self.path.exists() and not self._force:
+            raise BagError(f'{self.path}: file exists (use force to overwrite it)')
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return False
+
+    def add_topic(self, topic, msg_type, qos='reliable', depth=10, *, definition=None,
+                  encoding='ros2msg', metadata=None):
+        """
+        Register a topic of a message type (again with the same type: no-op).
+
+        ``msg_type`` as ``sensor_msgs/msg/PointCloud2`` or the class; ``qos`` and
+        ``depth`` as in ``qos_yaml``. ``definition`` (with schema ``encoding``)
+        replaces the text built from the installed ``.msg`` files; ``metadata``
+        adds channel metadata.
+
+        """
+        name = type_name(msg_type)
+        if definition is None:
+            try:
+                definition = message_definition(name)
+            except LookupError as exc:
+                raise BagError(f'{self.path}: topic {topic}: {exc}') from exc
+        meta = {'offered_qos_profiles': qos_yaml(qos, depth)}
+        hash_file = interface_file(name, '.json')
+        if hash_file is not None:  # rosbag2 Jazzy also stores the RIHS01 type hash
+            for entry in json.loads(hash_file.read_text()).get('type_hashes', []):
+                if entry.get('type_name') == name:
+                    meta['topic_type_hash'] = entry['hash_string']
+        meta.update(metadata or {})
+        if isinstance(definition, str):
+            definition = definition.encode()
+        self.add_channel(topic, ChannelInfo(name, encoding, definition, 'cdr', meta))
+
+    def add_channel(self, topic, info):
+        """Register a topic from a ``ChannelInfo`` (``BagReader.channel_info``), unchanged."""
+        self._check_open()
+        if topic in self._channels:
+            if self._channels[topic][1] != info.schema_name:
+                raise BagError(f'{self.path}: topic {topic} already has type '
+                               f'{self._channels[topic][1]}, not {info.schema_name}')
+            return
+        key = (info.schema_name, info.schema_encoding, bytes(info.schema_data))
+        if key not in self._schemas:
+            self._schemas[key] = self._writer.register_schema(*key)
+        channel_id = self._writer.register_channel(
+            topic, info.message_encoding, self._schemas[key], dict(info.metadata))
+        self._channels[topic] = [channel_id, info.schema_name, 0]
+
+    def write(self, topic, msg, log_time_ns, publish_time_ns=None):
+        """Serialize ``msg`` to CDR and write it; times in integer ns (publish = log if None)."""
+        wanted, got = self._entry(topic)[1], type_name(type(msg))
+        if got != wanted:
+            raise BagError(f'{self.path}: topic {topic} has type {wanted}, not {got}')
+        self.write_serialized(topic, serialize_message(msg), log_time_ns, publish_time_ns)
+
+    def write_serialized(self, topic, data, log_time_ns, publish_time_ns=None):
+        """Write serialized message bytes (e.g. copied from another bag) unchanged."""
+        entry = self._entry(topic)
+        log_time = int(log_time_ns)
+        publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
+        if log_time < 0 or publish_time < 0:
+            raise ValueError(f'times must be non-negative ns, got {log_time}, {publish_time}')
+        self._writer.add_message(entry[0], log_time, bytes(data), publish_time, entry[2])
+        entry[2] += 1
+
+    def _entry(self, topic):
+        self._check_open()
+        if topic not in self._channels:
+            raise BagError(f'{self.path}: topic {topic} was not added before writing')
+        return self._channels[topic]
+
+    def _check_open(self):
+        if not self._open:
+            raise BagError(f'{self.path}: the bag writer is closed')
+
+    def close(self):
+        """Finish the file (summary, footer) and rename it onto ``path``."""
+        if not self._open:
+            return
+        try:
+            self._writer.finish()
+            self._file.close()
+            self._open = False
+            self._check_target()
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self):
+        """Discard the bag: close and remove the temporary file; ``path`` is not touched."""
+        self._open = False
+        self._file.close()
+        self._tmp.unlink(missing_ok=True)
