@@ -95,6 +95,21 @@ class Constraints:
                           self._base - 1 - self.angle_points, self.angle_points)
         return Constraints(self.dimension, self.n_points, fixed, self.pairs, lengths, angles)
 
+    @property
+    def constant_points(self):
+        """
+        The constant rows of the extended point table, read-only, shape (n_fixed + 3, 3).
+
+        The fixed points, then the origin, e_x and e_z pseudo-points (as the compiled
+        kernels take them).
+        """
+        return self._const
+
+    @property
+    def squared_lengths(self):
+        """L^2 of each distance constraint, read-only, shape (n_dist,)."""
+        return self._L2
+
     # -- helpers ---------------------------------------------------------------------------
     def _col(self, point):
         """Jacobian column of each component of each (extended) point; -1 if constant."""

@@ -1,6 +1,6 @@
 """
-What the pipeline returns: the consistent kinematics of a frame (`Estimate`), of a
-trial (`Trajectory`), and the status of each point.
+What the pipeline returns: the consistent kinematics of a frame (`Estimate`, made by
+`build_estimate`), of a trial (`Trajectory`), and the status of each point.
 """
 
 from dataclasses import dataclass
@@ -99,3 +99,52 @@ class Trajectory:
             raise FrameError('no usable frame in the trial')
         return cls(**{f: np.array([getattr(e, f) for e in estimates]) for f in names},
                    dropped=list(dropped))
+
+
+def build_estimate(model, frame, q, qd, qdd, proj, weights, unknown=None):
+    """
+    The `Estimate` of a frame from its consistent q, qdot, qddot and their projection.
+
+    Parameters
+    ----------
+    model : Model
+    frame : kc_ros.core.frames.Frame
+    q, qd, qdd : ndarray, shape (n_coords,)
+    proj : Projection
+        Its residuals, iterations, convergence and free coordinates are reported.
+    weights : ndarray of shape (n_markers,), or None
+        The markers' final weight factors (below 1: DOWNWEIGHTED).
+    unknown : ndarray of bool, shape (n_points,), optional
+        Points the estimator does not determine either (UNRECOVERABLE, NaN).
+
+    """
+    dim = model.dimension
+    n_pts = model.n_points
+    n_pc = n_pts * dim
+    status = np.full(n_pts, SOLVED, np.int8)
+    status[:model.n_markers] = np.where(frame.seen, MEASURED, RECONSTRUCTED)
+    if weights is not None:
+        down = (weights < 1.0) & frame.seen
+        status[:model.n_markers][down] = DOWNWEIGHTED
+    free_pts = proj.free[:n_pc].reshape(n_pts, dim).any(axis=1)
+    if unknown is not None:
+        free_pts = free_pts | unknown
+    status[free_pts] = UNRECOVERABLE
+    free = proj.free
+    if unknown is not None:
+        free = free.copy()
+        free[:n_pc] |= np.repeat(unknown, dim)
+    if free.any():
+        # What the constraints do not determine is unknown: NaN, not the warm start.
+        # (The stream state keeps the finite values for the next frame's start.)
+        q, qd, qdd = (np.where(free, np.nan, x) for x in (q, qd, qdd))
+
+    def pts(x):
+        P = np.zeros((n_pts, 3))
+        P[:, :dim] = x[:n_pc].reshape(n_pts, dim)
+        P[free_pts] = np.nan
+        return P
+
+    return Estimate(frame.t, q, qd, qdd, pts(q), pts(qd), pts(qdd), proj.residual,
+                    proj.velocity_residual, proj.acceleration_residual, proj.iterations,
+                    proj.converged, status, frame.restart, frame.tag)

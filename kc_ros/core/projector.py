@@ -117,8 +117,22 @@ class Projector:
         self._kernel = _compiled_kcp() if compiled else None
         cons = self.cons
         self._kargs = (cons.dimension, cons.n_points, np.array(cons.pairs),
-                       np.array(cons._L2), np.array(cons.angle_points),
-                       np.array(cons._const))
+                       np.array(cons.squared_lengths), np.array(cons.angle_points),
+                       np.array(cons.constant_points))
+
+    @property
+    def compiled(self):
+        """True where the numba kernels are used (numba installed and ``compiled``)."""
+        return self._kernel is not None
+
+    @property
+    def kernel_args(self):
+        """
+        The model's arrays as the compiled kernels take them.
+
+        (dimension, n_points, pairs, squared lengths, angle points, constant points).
+        """
+        return self._kargs
 
     def project(self, q_star, qd_star, qdd_star, weights, q_start=None, multipliers=None):
         """
@@ -376,7 +390,7 @@ def angle_function(model, compiled=True):
             angle_values = None
         if angle_values is not None:
             args = (cons.dimension, cons.n_points, np.array(cons.angle_points),
-                    np.array(cons._const))
+                    np.array(cons.constant_points))
 
             def f(q):
                 out = np.empty(cons.n_angles)

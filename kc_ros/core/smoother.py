@@ -151,6 +151,12 @@ class NewmarkSmoother:
         self.a = np.zeros(self.n)
         self.samples = 0
 
+    def set_cutoff(self, cutoff_hz, damping):
+        """Derive (gamma, beta) from this cut-off and damping ratio from the next step on."""
+        self.cutoff_hz = cutoff_hz
+        self.damping = damping
+        self._h_map = None
+
     def parameters(self, h):
         """(gamma, beta) used for a step of size h."""
         if self.cutoff_hz > 0:

@@ -430,3 +430,72 @@ def test_3d_floating_body_with_joint_centre(centre_in_body):
     assert traj.converged.all()
     np.testing.assert_allclose(traj.residual, 0.0, atol=1e-10)
     assert np.abs(traj.points[:, 4] - centre).max() < 0.01
+
+
+# -- the estimators ---------------------------------------------------------------------
+ESTIMATORS = [
+    ('NewmarkPath', {}, False),
+    ('KalmanPath', {'smoother.lag_frames': 5, 'kalman.measurement_noise': 0.05,
+                    'kalman.process_noise': 30.0}, False),
+    ('KalmanPath', {'kalman.measurement_noise': 0.05, 'kalman.process_noise': 30.0}, True),
+    ('EkfPath', {'method': 'ekf', 'kalman.measurement_noise': 0.05,
+                 'kalman.process_noise': 1.2}, False),
+    ('EkfPath', {'method': 'ekf', 'smoother.lag_frames': 5, 'kalman.measurement_noise': 0.05,
+                 'kalman.process_noise': 1.2}, False),
+    ('EkfPath', {'method': 'ekf', 'kalman.measurement_noise': 0.05,
+                 'kalman.process_noise': 1.2}, True),
+]
+
+
+@pytest.mark.parametrize('name, overrides, zero_lag', ESTIMATORS)
+def test_estimators_share_one_interface_and_reset(fourbar, name, overrides, zero_lag):
+    """
+    Each estimator, driven on its own by frames, its warm starts and its projection, gives
+    what the pipeline gives, and the same again after a reset.
+    """
+    from kc_ros.core import estimators
+    from kc_ros.core.frames import FrameBuilder
+    truth, markers = make_fourbar_trial('gaussian', duration=0.6)
+    markers = planar(markers)
+    p = params(overrides)
+    pipe = Pipeline(fourbar, p, zero_lag=zero_lag)
+    est = pipe.estimator
+    assert type(est).__name__ == name and isinstance(est, estimators.Estimator)
+    assert (pipe.ekf is not None) == (name == 'EkfPath')
+    expected = list(pipe.run(truth.t, markers).q)
+
+    frames = FrameBuilder(fourbar, p['smoother.max_gap'])
+    track = estimators.Track(frames.first_guess)
+    projection = estimators.FrameProjection(fourbar, pipe.projector, p['outliers.threshold'],
+                                            p['outliers.iterations'])
+    noise = (p['kalman.measurement_noise'], p['kalman.process_noise'])
+    own = {'NewmarkPath': lambda: estimators.NewmarkPath(
+               fourbar, NewmarkSmoother(fourbar.n_coords, p['smoother.gamma'],
+                                        p['smoother.beta'], p['smoother.cutoff_hz'],
+                                        p['smoother.damping']), track, projection),
+           'KalmanPath': lambda: estimators.KalmanPath(fourbar, pipe.lag, noise, track,
+                                                       projection),
+           'EkfPath': lambda: estimators.EkfPath(fourbar, pipe.projector, pipe.lag, noise,
+                                                 track, projection)}[name]()
+
+    def run():
+        out = []
+        for k in range(len(truth.t)):
+            out += own.advance(frames.prepare(truth.t[k], markers[k], None, k))
+        out += own.flush()
+        return out
+
+    first = run()
+    assert [e.tag for e in first] == list(range(len(truth.t)))
+    np.testing.assert_array_equal(np.array([e.q for e in first]), expected)
+    report = own.report()
+    assert isinstance(report, dict)
+    frames.reset()
+    track.reset()
+    own.reset()
+    assert own.report() == {k: 0 for k in report}
+    again = run()
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a.q, b.q)
+        np.testing.assert_array_equal(a.qdd, b.qdd)
+    assert own.report() == report

@@ -1,0 +1,66 @@
+"""
+The causal Newmark smoother, then the projection (the seed paper; kcp, kc and raw with
+``smoother.lag_frames`` 0).
+
+The raw generalized coordinates go through the Newmark smoother-differentiator
+(`kc_ros.core.smoother`), then positions, velocities and accelerations are projected onto
+the constraint manifolds (`kc_ros.core.projector`). A coordinate without a measurement
+is fed to the smoother as its warm-start prediction and the smoother's state is then
+overwritten with the consistent values, so a marker that reappears continues smoothly.
+"""
+
+import numpy as np
+
+from kc_ros.core.errors import FrameError, ParamError
+from kc_ros.core.estimates import build_estimate
+from kc_ros.core.estimators.base import Estimator
+
+
+class NewmarkPath(Estimator):
+    """
+    One estimate per frame: Newmark smoothing, then the projection.
+
+    Parameters
+    ----------
+    model : Model
+    smoother : NewmarkSmoother
+        The pipeline's smoother (its cut-off may be an 'auto' choice).
+    track : Track
+        The stream's last output (warm starts).
+    projection : FrameProjection
+
+    """
+
+    def __init__(self, model, smoother, track, projection):
+        self.model = model
+        self.smoother = smoother
+        self.track = track
+        self.projection = projection
+
+    def reset(self):
+        """Forget the stream (the smoother starts again)."""
+        self.smoother.reset()
+
+    def advance(self, frame):
+        """The frame's estimate (a list of one)."""
+        track, smoother = self.track, self.smoother
+        q_start = track.warm_start(frame)
+        measured = frame.measured.copy()
+        q_in = np.where(measured, frame.q_star, q_start)
+        if frame.restart:
+            smoother.reset()
+        try:
+            v, a = smoother.step(frame.h, q_in)
+        except ParamError as exc:      # e.g. a cut-off above this frame interval's Nyquist
+            raise FrameError(str(exc), 'smoother') from None
+        q, qd, qdd, proj, weights = self.projection.project(frame, q_in, v.copy(), a.copy(),
+                                                            measured)
+        if self.projection.method == 'raw':
+            keep_q = np.where(measured, q, q_in)
+            smoother.set_state(~measured, keep_q, qd, qdd)
+            track.store(frame.t, keep_q, np.where(measured, qd, 0.0),
+                        np.where(measured, qdd, 0.0))
+        else:
+            smoother.set_state(~measured, q, qd, qdd)
+            track.store(frame.t, q, qd, qdd)
+        return [build_estimate(self.model, frame, q, qd, qdd, proj, weights)]

@@ -1,0 +1,204 @@
+"""
+The input side of the pipeline: one frame's raw generalized coordinates, weights and
+first guess (`FrameBuilder`), carried with what its delayed output needs (`Frame`).
+
+The raw generalized coordinates are the marker coordinates and the angles computed from
+the raw markers, unwrapped against the previous frame's. Coordinates without a
+measurement in a frame (an occluded marker, an unmeasured point, an angle whose points are
+not all seen) get weight 0.
+"""
+
+from dataclasses import replace
+import math
+
+import numpy as np
+
+from kc_ros.core.errors import FrameError
+from kc_ros.core.model import fill_from_shapes, point_table
+from kc_ros.core.projector import angle_function
+
+
+def _wrap(x):
+    return (x + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def check_frame(model, t, markers, after=None):
+    """
+    Validate one frame; return (t, markers as (n_markers, 3) float) or raise FrameError.
+
+    ``after``: the time of the previous frame accepted (the stamps must increase).
+    """
+    try:
+        t = float(t)
+    except (TypeError, ValueError):
+        raise FrameError(f'time {t!r} is not a number', 'time') from None
+    if not math.isfinite(t):
+        raise FrameError(f'time {t!r} is not finite', 'time')
+    if after is not None and t <= after:
+        raise FrameError(f'stamp {t:.9f} s is not after the previous frame '
+                         f'({after:.9f} s)', 'stamp_order')
+    m = np.asarray(markers, float)
+    if m.ndim != 2 or m.shape[0] != model.n_markers or m.shape[1] not in (model.dimension, 3):
+        raise FrameError(f'markers must have shape ({model.n_markers}, 3), got {m.shape}',
+                         'shape')
+    return t, m
+
+
+def check_markers(model, m, weights):
+    """Raise FrameError if no marker of the frame is seen (finite, weight > 0)."""
+    dim = model.dimension
+    seen = np.isfinite(m[:, :dim]).all(axis=1)
+    if weights is not None:
+        seen &= np.asarray(weights, float).reshape(model.n_markers) > 0
+    if not seen.any():
+        raise FrameError('all markers missing', 'all_missing')
+
+
+class Frame:
+    """
+    One input frame on its way through the pipeline (what its delayed output needs).
+
+    Attributes
+    ----------
+    index : int
+        Input order of the frames processed since the stream (re)started.
+    t, h : float
+        Time, and seconds since the previous frame processed (0 for the first).
+    restart : bool
+        The first frame, or one after a gap longer than ``smoother.max_gap``.
+    X : ndarray, shape (n_markers, dim)
+        Raw markers; ``seen`` which are finite with a positive weight.
+    weights : ndarray or None
+        Per-marker weight factors as given (an estimator may add outlier factors).
+    q_star, measured, w : ndarray, shape (n_coords,)
+        Raw coordinates (NaN where not measured), which are measured, their weights.
+    guess : ndarray or None
+        The first guess of the stream's first frame (None later).
+    tag : object
+        Returned as ``Estimate.tag``.
+    q_out : tuple or None
+        What an estimator keeps of its filtered output for the frame's smoothed one.
+
+    """
+
+    __slots__ = ('index', 't', 'h', 'restart', 'X', 'seen', 'weights', 'q_star', 'measured',
+                 'w', 'guess', 'tag', 'q_out')
+
+    def __init__(self, **kw):
+        for k in self.__slots__:
+            setattr(self, k, kw.get(k))
+
+
+class FrameBuilder:
+    """
+    Builds the `Frame` of each input frame of one stream of a calibrated model.
+
+    Parameters
+    ----------
+    model : Model
+    max_gap : float
+        Seconds between frames beyond which a frame restarts the estimator.
+
+    """
+
+    def __init__(self, model, max_gap):
+        self.model = model
+        self.max_gap = max_gap
+        dim = model.dimension
+        self._n_pc = model.n_points * dim
+        self._angle_slice = slice(self._n_pc, model.n_coords)
+        self._marker_cols = model.n_markers * dim
+        self._partners = self._point_partners()
+        self.angles = angle_function(model)
+        self.reset()
+
+    def reset(self):
+        """Forget the stream: frame times, angle references and the frame count."""
+        self.last_t = None       # time of the last frame built
+        self._angle_ref = None
+        self._count = 0
+
+    def forget_time(self):
+        """The next frame restarts the estimator (after frames held for tuning)."""
+        self.last_t = None
+
+    def _point_partners(self):
+        partners = [set() for _ in range(self.model.n_points)]
+        for ia, ib in self.model.pairs:
+            if ia < self.model.n_points:
+                partners[ia].add(int(ib))
+            if ib < self.model.n_points:
+                partners[ib].add(int(ia))
+        return [sorted(p) for p in partners]
+
+    def prepare(self, t, m, weights, tag):
+        """The `Frame` of a checked frame: raw coordinates, raw angles, weights."""
+        model, dim = self.model, self.model.dimension
+        X = m[:, :dim]
+        seen = np.isfinite(X).all(axis=1)
+        if weights is not None:
+            weights = np.asarray(weights, float).reshape(model.n_markers)
+            seen &= weights > 0
+        restart = self.last_t is None or (t - self.last_t) > self.max_gap
+        h = 0.0 if self.last_t is None else t - self.last_t
+        n = model.n_coords
+        q_star = np.full(n, np.nan)
+        measured = np.zeros(n, bool)
+        q_star[:self._marker_cols] = np.where(seen[:, None], X, np.nan).ravel()
+        measured[:self._marker_cols] = np.repeat(seen, dim)
+        guess = self.first_guess(q_star, seen) if self._angle_ref is None else None
+        if model.n_angles:
+            # Raw angles from the raw markers, unwrapped against the previous value.
+            phi = self.angles(q_star)
+            ref = guess[self._angle_slice] if self._angle_ref is None else self._angle_ref
+            ok = np.isfinite(phi)
+            raw = ref + _wrap(phi - ref)
+            q_star[self._angle_slice] = np.where(ok, raw, np.nan)
+            measured[self._angle_slice] = ok
+            self._angle_ref = np.where(ok, raw, ref)
+        w = np.where(measured, model.weights, 0.0)
+        if weights is not None:
+            w[:self._marker_cols] *= np.repeat(np.clip(weights, 0.0, None), dim)
+            measured &= w > 0
+        self.last_t = t
+        frame = Frame(index=self._count, t=t, h=h, restart=restart, X=X, seen=seen,
+                      weights=weights, q_star=q_star, measured=measured, w=w, guess=guess,
+                      tag=tag)
+        self._count += 1
+        return frame
+
+    def first_guess(self, q_star, seen):
+        """Start values for the first frame: body shapes, then rules, then neighbours."""
+        model, dim = self.model, self.model.dimension
+        guess = q_star.copy()
+        P = np.full((model.n_points, 3), np.nan)
+        P[:model.n_markers, :dim] = q_star[:self._marker_cols].reshape(-1, dim)
+        if dim == 2:
+            P[:model.n_markers, 2] = 0.0
+        fill_from_shapes(model, P)
+        if not np.isfinite(P).all():
+            # Placement rules that this one frame can evaluate (not functional ones).
+            simple = {k: r for k, r in model.point_rules.items() if r[0] != 'joint'}
+            if simple:
+                table = point_table(replace(model, point_rules=simple),
+                                    q_star[:self._marker_cols].reshape(1, -1, dim))[0]
+                todo = ~np.isfinite(P).all(axis=1)
+                P[todo] = table[:model.n_points][todo]
+        known = np.isfinite(P).all(axis=1)
+        rng = np.random.default_rng(0)
+        for _ in range(3):     # neighbours of neighbours for chains of unknown points
+            for i in range(model.n_points):
+                if known[i]:
+                    continue
+                near = [j for j in self._partners[i] if known[j]]
+                if near:
+                    # Off the line of its neighbours, where distance Jacobians are singular.
+                    P[i] = P[near].mean(axis=0) + 0.1 * model.length_scale * \
+                        rng.standard_normal(3) * (np.arange(3) < dim)
+                    known[i] = True
+        P[~known] = 0.0
+        guess[:self._n_pc] = P[:model.n_points, :dim].ravel()
+        if model.n_angles:
+            phi = self.angles(guess)
+            guess[self._angle_slice] = np.nan_to_num(phi)
+        return guess
