@@ -10,6 +10,7 @@ import time
 
 from kc_ros.core.model import load_model, Model
 from kc_ros.core.params import load_params, Params
+from kc_ros.io.layout import absolute_topic  # noqa: F401 (the verbs' import of it)
 
 
 CLOUD = 'sensor_msgs/msg/PointCloud2'
@@ -24,11 +25,6 @@ OUTPUT_TOPICS = {'/consistent/markers': CLOUD, '/consistent/velocities': CLOUD,
 TRUTH_TOPICS = {'/truth/markers': CLOUD, '/truth/velocities': CLOUD,
                 '/truth/accelerations': CLOUD, '/truth/coordinates': TRAJECTORY}
 NODE_NAME = 'kc_node'
-
-
-def absolute_topic(topic):
-    """Topic names in a bag are absolute; a relative one is taken in the root namespace."""
-    return topic if topic.startswith('/') else '/' + topic
 
 
 def as_params(params):

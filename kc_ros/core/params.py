@@ -36,61 +36,171 @@ _Loader.add_implicit_resolver(
     |\.(?:nan|NaN|NAN))$''', re.X),
     list('-+0123456789.'))
 
-# name: (default, description with units)
-SPEC = {
-    'model': ('fourbar.yaml', 'model file; a relative path resolves against the parameters '
-                              "file's folder, then the package config folder"),
-    'method': ('kcp', 'kcp (the paper: project all coordinates) | kc (Silva-Ambrosio: drivers '
-                      'held, Newton-Raphson for the rest) | ekf (extended Kalman filter on '
-                      'the independent coordinates, markers as measurements) | raw (no '
-                      'projection)'),
-    'smoother.gamma': (3.5, 'Newmark gamma (eq. 6), >= 1/2; used when cutoff_hz is 0'),
-    'smoother.beta': (40.0, 'Newmark beta (eq. 5), >= (1/2 + gamma)^2 / 4; used when '
-                            'cutoff_hz is 0'),
-    'smoother.cutoff_hz': (0.0, "Hz; > 0 derives gamma and beta from this cut-off and damping "
-                                "for each step size; 'auto' chooses it and the damping on the "
-                                "first tuning.frames frames (the pair whose consistent output "
-                                "best predicts the markers 30 ms ahead)"),
-    'smoother.damping': (0.707, "damping ratio of the cut-off pole pair, in (0, 1]; chosen "
-                                "with the cut-off when cutoff_hz is 'auto'"),
-    'smoother.lag_frames': (0, 'frames: N > 0 publishes frame n - N smoothed with the frames up '
-                               'to n (fixed-lag Rauch-Tung-Striebel smoother; for kcp, kc and '
-                               'raw it replaces Newmark by a constant-acceleration Kalman '
-                               'smoother per coordinate); 0 = causal'),
-    'smoother.max_gap': (0.2, 's; a gap between frames longer than this restarts the smoother'),
-    'projection.penalty': (1.0e6, 'penalty factor alpha of eqs. (10)-(12), > 0'),
-    'projection.tolerance': (1.0e-10, 'relative convergence tolerance (times the model length '
-                                      'for |dq|, its square for |Phi|), > 0'),
-    'projection.max_iterations': (50, 'position iterations per frame, >= 1'),
-    'kalman.measurement_noise': ('auto', "m; standard deviation of a marker coordinate, for ekf "
-                                         "and the lag smoother; 'auto': maximum likelihood of "
-                                         "the innovations (ekf) or the residual analysis's "
-                                         "noise level, on the first tuning.frames frames"),
-    'kalman.process_noise': ('auto', "m s^-2.5; jerk noise density of the markers' motion (the "
-                                     "square root of its spectral density q); the filter's "
-                                     "cut-off is about (q / (r h))^(1/6) / (2 pi) Hz; 'auto' as "
-                                     "kalman.measurement_noise"),
-    'tuning.frames': (100, "frames held at the start of a stream (and after a restart of the "
-                           "tuning) to choose the 'auto' values, then processed; >= 30"),
-    'outliers.threshold': (0.0, 'm; > 0: a marker farther than this from the consistent model '
-                                'is down-weighted (weight (threshold / distance)^2, 0 beyond 3 '
-                                'thresholds) and the '
-                                'frame projected again; 0 = off'),
-    'outliers.iterations': (3, 'reweighting passes per frame, >= 1'),
-    'calibration.frames': (0, 'frames: > 0 calibrates a model with open lengths from the first '
-                              'frames of the stream (they are dropped, reason calibrating); '
-                              '0 = such a model is refused'),
-    'qos_depth': (100, 'queue depth of the subscription and the publishers, >= 1'),
-    'diagnostics_period': (1.0, 's between /diagnostics messages, > 0'),
-}
+METHODS = PROJECTOR_METHODS + ('ekf',)
 # The fewest frames 'auto' can tune on: the residual analysis needs 20 samples
 # (kc_ros.core.tuning.MIN_SAMPLES) and the EKF likelihood as many after its 10-frame burn-in.
 MIN_TUNING_FRAMES = 30
-_INT_MIN = {'tuning.frames': MIN_TUNING_FRAMES}
-_INTS = ('projection.max_iterations', 'qos_depth', 'outliers.iterations', 'tuning.frames')
-_NON_NEGATIVE_INTS = ('calibration.frames', 'smoother.lag_frames')
-AUTO = ('smoother.cutoff_hz', 'kalman.measurement_noise', 'kalman.process_noise')
-METHODS = PROJECTOR_METHODS + ('ekf',)
+
+
+@dataclass(frozen=True)
+class Param:
+    """
+    One parameter of the node and the bag tool: a row of `TABLE`.
+
+    Attributes
+    ----------
+    name : str
+        Dotted name (``smoother.gamma``).
+    type : type
+        ``str``, ``int`` or ``float``: the ROS type of its value (and of `default`).
+    default : object
+        The default (``'auto'`` for a parameter whose default is chosen on the stream).
+    text : str
+        What it is and does, without its unit and range (`description` adds them).
+    unit : str
+        SI unit, ``'frames'``, or '' (dimensionless, or not a quantity).
+    low, high : float or int or None
+        The range; None: unbounded on that side.
+    low_open, high_open : bool
+        Whether that bound is excluded.
+    auto : bool
+        ``'auto'`` is allowed in place of a number (the ROS parameter is then dynamically
+        typed).
+    choices : tuple of str
+        The allowed values of a string parameter; empty: any non-empty string.
+    hint : str
+        Said after the range in the error message (what a special value means).
+    condition : str
+        When the range applies: '' always (`validate` checks it); else the parameter is
+        used only then, and its range is part of a check of several parameters done by
+        `validate` in that case (its range is then a necessary condition).
+    constraint : str
+        A further condition involving other parameters, checked by `validate`.
+    read_only : bool
+        Fixed when the node starts.
+
+    """
+
+    name: str
+    type: type
+    default: object
+    text: str
+    unit: str = ''
+    low: object = None
+    high: object = None
+    low_open: bool = False
+    high_open: bool = False
+    auto: bool = False
+    choices: tuple = ()
+    hint: str = ''
+    condition: str = ''
+    constraint: str = ''
+    read_only: bool = False
+
+    def range_text(self):
+        """The range as words: ``'> 0'``, ``'in (0, 1]'``, ``'an integer >= 1'``, ``''``."""
+        if self.type is str:
+            return f'one of {", ".join(self.choices)}' if self.choices else 'a non-empty string'
+        low, high = _number(self.low), _number(self.high)
+        if self.low is not None and self.high is not None:
+            text = (f'in {"(" if self.low_open else "["}{low}, {high}'
+                    f'{")" if self.high_open else "]"}')
+        elif self.low is not None:
+            text = f'{">" if self.low_open else ">="} {low}'
+        elif self.high is not None:
+            text = f'{"<" if self.high_open else "<="} {high}'
+        else:
+            text = ''
+        return f'an integer {text}'.strip() if self.type is int else text
+
+    def must_be(self):
+        """What the error messages of `validate` say the value must be."""
+        text = self.range_text() + (f' ({self.hint})' if self.hint else '')
+        return text + " or 'auto'" if self.auto else text
+
+    def contains(self, value):
+        """Whether a number lies in the range (bounds as given, open or closed)."""
+        if self.low is not None and (value < self.low or self.low_open and value == self.low):
+            return False
+        return self.high is None or not (value > self.high
+                                         or self.high_open and value == self.high)
+
+    @property
+    def description(self):
+        """``unit; text; range`` (the ROS descriptor's description, `SPEC`'s text)."""
+        limits = self.range_text() if self.type is not str or self.choices else ''
+        if self.auto:
+            limits += " or 'auto'"
+        if self.constraint:
+            limits = f'{limits}, {self.constraint}' if limits else self.constraint
+        if self.condition:
+            limits += f' ({self.condition})'
+        return '; '.join(part for part in (self.unit, self.text, limits) if part)
+
+
+def _number(x):
+    """A bound as written in the texts: 0 and 1, not 0.0 and 1.0."""
+    if x is None:
+        return ''
+    return str(int(x)) if float(x).is_integer() else repr(x)
+
+
+_F = float
+TABLE = (
+    Param('model', str, 'fourbar.yaml', "model file; a relative path resolves against the "
+          "parameters file's folder, then the package config folder"),
+    Param('method', str, 'kcp', 'kcp (the paper: project all coordinates) | kc '
+          '(Silva-Ambrosio: drivers held, Newton-Raphson for the rest) | ekf (extended Kalman '
+          'filter on the independent coordinates, markers as measurements) | raw (no '
+          'projection)', choices=METHODS),
+    Param('smoother.gamma', _F, 3.5, 'Newmark gamma (eq. 6)', low=0.5,
+          condition='used and checked when cutoff_hz is 0'),
+    Param('smoother.beta', _F, 40.0, 'Newmark beta (eq. 5)', low=0.25,
+          constraint='>= (1/2 + gamma)^2 / 4', condition='used and checked when cutoff_hz is 0'),
+    Param('smoother.cutoff_hz', _F, 0.0, "> 0 derives gamma and beta from this cut-off and "
+          "damping for each step size; 'auto' chooses it and the damping on the first "
+          "tuning.frames frames (the pair whose consistent output best predicts the markers "
+          "30 ms ahead)", unit='Hz', low=0.0, auto=True, hint='0 = use gamma and beta'),
+    Param('smoother.damping', _F, 0.707, "damping ratio of the cut-off pole pair; chosen with "
+          "the cut-off when cutoff_hz is 'auto'", low=0.0, high=1.0, low_open=True),
+    Param('smoother.lag_frames', int, 0, 'N > 0 publishes frame n - N smoothed with the frames '
+          'up to n (fixed-lag Rauch-Tung-Striebel smoother; for kcp, kc and raw it replaces '
+          'Newmark by a constant-acceleration Kalman smoother per coordinate); 0 = causal',
+          unit='frames', low=0),
+    Param('smoother.max_gap', _F, 0.2, 'a gap between frames longer than this restarts the '
+          'smoother', unit='s', low=0.0, low_open=True),
+    Param('projection.penalty', _F, 1.0e6, 'penalty factor alpha of eqs. (10)-(12)', low=0.0,
+          low_open=True),
+    Param('projection.tolerance', _F, 1.0e-10, 'relative convergence tolerance (times the '
+          'model length for |dq|, its square for |Phi|)', low=0.0, low_open=True),
+    Param('projection.max_iterations', int, 50, 'position iterations per frame', low=1),
+    Param('kalman.measurement_noise', _F, 'auto', "standard deviation of a marker coordinate, "
+          "for ekf and the lag smoother; 'auto': maximum likelihood of the innovations (ekf) "
+          "or the residual analysis's noise level, on the first tuning.frames frames",
+          unit='m', low=0.0, low_open=True, auto=True),
+    Param('kalman.process_noise', _F, 'auto', "jerk noise density of the markers' motion (the "
+          "square root of its spectral density q); the filter's cut-off is about "
+          "(q / (r h))^(1/6) / (2 pi) Hz; 'auto' as kalman.measurement_noise",
+          unit='m s^-2.5', low=0.0, low_open=True, auto=True),
+    Param('tuning.frames', int, 100, "held at the start of a stream (and after a restart of "
+          "the tuning) to choose the 'auto' values, then processed", unit='frames',
+          low=MIN_TUNING_FRAMES),
+    Param('outliers.threshold', _F, 0.0, '> 0: a marker farther than this from the consistent '
+          'model is down-weighted (weight (threshold / distance)^2, 0 beyond 3 thresholds) and '
+          'the frame projected again; 0 = off', unit='m', low=0.0, hint='0 = off'),
+    Param('outliers.iterations', int, 3, 'reweighting passes per frame', low=1),
+    Param('calibration.frames', int, 0, '> 0 calibrates a model with open lengths from the '
+          'first frames of the stream (they are dropped, reason calibrating); 0 = such a model '
+          'is refused', unit='frames', low=0),
+    Param('qos_depth', int, 100, 'queue depth of the subscription and the publishers; fixed '
+          'when the node starts', unit='messages', low=1, read_only=True),
+    Param('diagnostics_period', _F, 1.0, 'time between /diagnostics messages', unit='s', low=0.0,
+          low_open=True),
+)
+PARAMS = MappingProxyType({p.name: p for p in TABLE})
+# name: (default, description with unit and range)
+SPEC = {p.name: (p.default, p.description) for p in TABLE}
+AUTO = tuple(p.name for p in TABLE if p.auto)
 
 
 @dataclass(frozen=True)
@@ -101,7 +211,7 @@ class Params:
     Attributes
     ----------
     values : mapping
-        Dotted name -> value, every name of `SPEC`.
+        Dotted name -> value, every name of `TABLE`.
     source : str
         The parameters file, or '<defaults>'.
     base_dir : Path or None
@@ -144,67 +254,77 @@ def _flatten(mapping, source, prefix=''):
 
 
 def validate(values, source='<parameters>'):
-    """Check every value of a flat parameter dictionary; return it with types normalised."""
-    unknown = sorted(set(values) - set(SPEC))
+    """
+    Check every value of a flat parameter dictionary against `TABLE`.
+
+    Parameters
+    ----------
+    values : dict
+        Dotted name -> value; a missing name takes its default.
+    source : str, optional
+        Where the values come from, the start of every message.
+
+    Returns
+    -------
+    dict
+        Every name of `TABLE`, ints as int and numbers as float.
+
+    Raises
+    ------
+    ParamError
+        ``'{source}: {name}: must be ..., got {value!r}'``.
+
+    """
+    unknown = sorted(set(values) - set(PARAMS))
     if unknown:
         raise ParamError(f'{source}: unknown parameter {unknown[0]!r} '
-                         f'(known: {", ".join(SPEC)})')
-    out = {name: values.get(name, default) for name, (default, _) in SPEC.items()}
-    for name, value in out.items():
-        if name in ('model', 'method'):
-            if not isinstance(value, str) or not value:
-                raise ParamError(f'{source}: {name}: must be a non-empty string, got {value!r}')
-            continue
-        if name in AUTO and isinstance(value, str):
-            if value != 'auto':
-                raise ParamError(f"{source}: {name}: must be a number or 'auto', got {value!r}")
-            continue
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not math.isfinite(value):
-            raise ParamError(f'{source}: {name}: must be a finite number, got {value!r}')
-        if name in _INTS or name in _NON_NEGATIVE_INTS:
-            low = _INT_MIN.get(name, 1 if name in _INTS else 0)
-            if int(value) != value or value < low:
-                raise ParamError(f'{source}: {name}: must be an integer >= {low}, '
-                                 f'got {value!r}')
-            out[name] = int(value)
-        else:
-            out[name] = float(value)
-    if out['method'] not in METHODS:
-        raise ParamError(f'{source}: method: must be one of {", ".join(METHODS)}, '
-                         f'got {out["method"]!r}')
-    for name in ('projection.penalty', 'projection.tolerance', 'smoother.max_gap',
-                 'diagnostics_period'):
-        if out[name] <= 0:
-            raise ParamError(f'{source}: {name}: must be > 0, got {out[name]!r}')
-    if out['outliers.threshold'] < 0:
-        raise ParamError(f'{source}: outliers.threshold: must be >= 0 (0 = off), '
-                         f'got {out["outliers.threshold"]!r}')
-    for name in ('kalman.measurement_noise', 'kalman.process_noise'):
-        if out[name] != 'auto' and out[name] <= 0:
-            raise ParamError(f"{source}: {name}: must be > 0 or 'auto', got {out[name]!r}")
-    cutoff = out['smoother.cutoff_hz']
-    if cutoff != 'auto' and cutoff < 0:
-        raise ParamError(f"{source}: smoother.cutoff_hz: must be >= 0 (0 = use gamma and beta) "
-                         f"or 'auto', got {cutoff!r}")
+                         f'(known: {", ".join(PARAMS)})')
+    out = {p.name: values.get(p.name, p.default) for p in TABLE}
+    for p in TABLE:
+        out[p.name] = _typed(p, out[p.name], source)
+    for p in TABLE:
+        if p.choices and out[p.name] not in p.choices:
+            raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, '
+                             f'got {out[p.name]!r}')
     try:
-        if cutoff == 'auto':
-            if not 0 < out['smoother.damping'] <= 1:
-                raise ParamError(f'smoother.damping: must be in (0, 1], '
-                                 f'got {out["smoother.damping"]!r}')
-        elif out['smoother.cutoff_hz'] > 0:
+        cutoff = out['smoother.cutoff_hz']
+        if cutoff != 'auto' and cutoff > 0:
             # The step size is only known from the stream (a cut-off above its Nyquist
             # frequency drops frames with that reason); check the map well below Nyquist.
-            newmark_from_cutoff(out['smoother.cutoff_hz'], out['smoother.damping'],
-                                0.1 / out['smoother.cutoff_hz'])
-        else:
-            if not 0 < out['smoother.damping'] <= 1:
-                raise ParamError(f'smoother.damping: must be in (0, 1], '
-                                 f'got {out["smoother.damping"]!r}')
-            check_newmark(out['smoother.gamma'], out['smoother.beta'])
+            # This checks the damping too, saying why it must be in (0, 1].
+            newmark_from_cutoff(cutoff, out['smoother.damping'], 0.1 / cutoff)
     except ParamError as exc:
         raise ParamError(f'{source}: {exc}') from None
+    for p in TABLE:
+        value = out[p.name]
+        if p.type is float and not p.condition and value != 'auto' and not p.contains(value):
+            raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, got {value!r}')
+    if out['smoother.cutoff_hz'] == 0:
+        try:
+            check_newmark(out['smoother.gamma'], out['smoother.beta'])
+        except ParamError as exc:
+            raise ParamError(f'{source}: {exc}') from None
     return out
+
+
+def _typed(p, value, source):
+    """The value of parameter `p` as its type, its type and integer range checked."""
+    if p.type is str:
+        if not isinstance(value, str) or not value:
+            raise ParamError(f'{source}: {p.name}: must be a non-empty string, got {value!r}')
+        return value
+    if p.auto and isinstance(value, str):
+        if value != 'auto':
+            raise ParamError(f"{source}: {p.name}: must be a number or 'auto', got {value!r}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value):
+        raise ParamError(f'{source}: {p.name}: must be a finite number, got {value!r}')
+    if p.type is float:
+        return float(value)
+    if int(value) != value or not p.contains(value):
+        raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, got {value!r}')
+    return int(value)
 
 
 def load_params(path=None, overrides=None):

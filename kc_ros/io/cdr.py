@@ -10,7 +10,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from kc_ros.io.layout import NS_PER_S
+from kc_ros.io.layout import cloud_layout, Field, joint_state_selection, stamp_parts
+from kc_ros.io.layout import trajectory_names
 
 
 # -- CDR of the output messages --------------------------------------------------------
@@ -18,9 +19,9 @@ from kc_ros.io.layout import NS_PER_S
 # rmw_fastrtps writes it; alignment counted from after the 4-byte encapsulation header;
 # an empty sequence is not aligned) instead of building rclpy messages and calling
 # serialize_message: 5-10 times faster per message. test_bag.py decodes every kind with
-# rclpy and with mcap_ros2 against messages built by kc_ros.ros.conversions.
+# rclpy and with mcap_ros2 against messages built by kc_ros.ros.conversions; what goes in
+# them (fields, steps, status byte, coordinates) is kc_ros.io.layout's, shared with those.
 _ENCAPSULATION = b'\x00\x01\x00\x00'
-_FLOAT64 = 8   # PointField.FLOAT64
 
 
 def _pad(offset, align):
@@ -32,6 +33,14 @@ def _cdr_string(text, offset):
     data = text.encode() + b'\x00'
     out = struct.pack('<I', len(data)) + data
     return out + _pad(offset + len(out), 4)
+
+
+def _cloud_middle(layout, n_points):
+    """CDR of a cloud's height .. row_step (all 4-aligned), from its `CloudLayout`."""
+    fields = b''.join(_cdr_string(f.name, 0) + struct.pack('<IBxxxI', *f[1:])
+                      for f in layout.fields)
+    return (struct.pack('<III', 1, n_points, len(layout.fields)) + fields
+            + struct.pack('<?xxxII', False, layout.point_step, layout.row_step(n_points)))
 
 
 def _cdr_strings(names, offset):
@@ -55,25 +64,19 @@ class FrameEncoder:
 
     def __init__(self, model):
         n_points = model.n_points
-        self._coord_names = tuple(model.coordinate_names)
-        self._angle_names = tuple(model.angle_names)
-        self._angle_index = np.asarray(model.angle_index, dtype=int)
-        fields = b''
-        for i, name in enumerate('xyz'):
-            fields += _cdr_string(name, 0) + struct.pack('<IBxxxI', 8 * i, _FLOAT64, 1)
-        # height, width, fields, is_bigendian, point_step, row_step: all 4-aligned
-        self._cloud_middle = (struct.pack('<III', 1, n_points, 3) + fields
-                              + struct.pack('<?xxxII', False, 24, 24 * n_points))
-        self._cloud_bytes = 24 * n_points
-        fields += _cdr_string('status', 0) + struct.pack('<IBxxxI', 24, 2, 1)   # UINT8
-        self._status_middle = (struct.pack('<III', 1, n_points, 4) + fields
-                               + struct.pack('<?xxxII', False, 32, 32 * n_points))
+        self._coord_names = trajectory_names(model)
+        self._angle_names, self._angle_index = joint_state_selection(model)
+        self._xyz = cloud_layout()
+        self._xyz_status = cloud_layout(status=True)
+        self._cloud_middle = _cloud_middle(self._xyz, n_points)
+        self._status_middle = _cloud_middle(self._xyz_status, n_points)
+        self._n_points = n_points
         self._headers = {}  # frame_id -> (frame_id CDR, length)
         self._tails = {}    # (kind, body offset after the header) -> constant parts
 
     def header(self, stamp_ns, frame_id):
         """CDR of a ``std_msgs/Header`` (body offset 0), from integer ns and a frame id."""
-        sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+        sec, nanosec = stamp_parts(stamp_ns)
         fid = self._headers.get(frame_id)
         if fid is None:
             data = frame_id.encode() + b'\x00'
@@ -82,27 +85,24 @@ class FrameEncoder:
 
     def cloud(self, head, points):
         """CDR of a PointCloud2 of float64 x, y, z from ``header()`` and (n_points, 3)."""
-        data = np.ascontiguousarray(points, dtype='<f8').tobytes()
-        if len(data) != self._cloud_bytes:
-            raise ValueError(f'points must have {self._cloud_bytes // 24} rows')
-        dense = b'\x01' if np.isfinite(points).all() else b'\x00'
-        return b''.join((_ENCAPSULATION, head, _pad(len(head), 4), self._cloud_middle,
-                         struct.pack('<I', len(data)), data, dense))
+        return self._cloud(head, self._cloud_middle, *self._xyz.data(self._rows(points)))
 
     def status_cloud(self, head, points, status):
         """The cloud of ``cloud`` plus a UINT8 field ``status`` (point_step 32), as
         ``kc_ros.ros.conversions.cloud_from_points(..., status=...)`` builds it."""
-        points = np.asarray(points, dtype='<f8')
-        if points.shape[0] * 24 != self._cloud_bytes:
-            raise ValueError(f'points must have {self._cloud_bytes // 24} rows')
-        padded = np.zeros((points.shape[0], 4), '<f8')
-        padded[:, :3] = points
-        raw = padded.view(np.uint8).reshape(points.shape[0], 32)
-        raw[:, 24] = np.asarray(status).astype(np.uint8)
-        data = raw.tobytes()
-        dense = b'\x01' if np.isfinite(points).all() else b'\x00'
-        return b''.join((_ENCAPSULATION, head, _pad(len(head), 4), self._status_middle,
-                         struct.pack('<I', len(data)), data, dense))
+        return self._cloud(head, self._status_middle,
+                           *self._xyz_status.data(self._rows(points), status))
+
+    def _rows(self, points):
+        points = np.asarray(points)
+        if points.shape != (self._n_points, 3):
+            raise ValueError(f'points must have {self._n_points} rows')
+        return points
+
+    @staticmethod
+    def _cloud(head, middle, data, dense):
+        return b''.join((_ENCAPSULATION, head, _pad(len(head), 4), middle,
+                         struct.pack('<I', len(data)), data, b'\x01' if dense else b'\x00'))
 
     def _f64_sequence(self, values, offset):
         """CDR of a float64 sequence at a 4-aligned offset: count, padding, values."""
@@ -147,14 +147,7 @@ class FrameEncoder:
         return b''.join(parts)
 
 
-class _Field(NamedTuple):
-    name: str
-    offset: int
-    datatype: int
-    count: int
-
-
-class _Cloud(NamedTuple):
+class CdrCloud(NamedTuple):
     """The PointCloud2 fields `markers_from_cloud` reads, plus the header."""
 
     sec: int
@@ -184,7 +177,7 @@ def cloud_from_cdr(data):
 
     Returns
     -------
-    _Cloud or None
+    CdrCloud or None
         With the attributes of a PointCloud2 that `markers_from_cloud` uses;
         ``data`` is a memoryview into ``data``.
 
@@ -217,7 +210,7 @@ def cloud_from_cdr(data):
         (size,) = struct.unpack_from('<I', body, end)
         if end + 4 + size + 1 > len(body):
             return None
-        return _Cloud(sec, nanosec, frame_id, *layout, body[end + 4:end + 4 + size])
+        return CdrCloud(sec, nanosec, frame_id, *layout, body[end + 4:end + 4 + size])
     except (struct.error, IndexError, UnicodeDecodeError, ValueError):
         return None
 
@@ -233,7 +226,7 @@ def _parse_layout(raw):
         at += 4 + n
         at += -at % 4
         offset, datatype, count = struct.unpack_from('<IBxxxI', raw, at)
-        fields.append(_Field(name, offset, datatype, count))
+        fields.append(Field(name, offset, datatype, count))
         at += 12
     big, point_step, row_step = struct.unpack_from('<?xxxII', raw, at)
     return height, width, tuple(fields), big, point_step, row_step

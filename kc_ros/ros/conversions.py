@@ -4,7 +4,9 @@ Conversions between ROS 2 messages and the numpy arrays of the kc_ros core.
 The core works in seconds (float) and metres; messages carry
 ``builtin_interfaces/Time`` stamps and binary point clouds. This module is the
 only place where the two meet: it imports message packages but never creates
-an rclpy node, so it is usable (and tested) without ``rclpy.init``.
+an rclpy node, so it is usable (and tested) without ``rclpy.init``. What the output
+messages hold (fields, steps, status byte, coordinates) is `kc_ros.io.layout`'s, which
+the bag tool's CDR encoder follows too.
 """
 
 from functools import lru_cache
@@ -12,18 +14,17 @@ from functools import lru_cache
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from sensor_msgs.msg import JointState, PointCloud2, PointField
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from kc_ros.core.errors import FrameError
-from kc_ros.io.layout import NS_PER_S  # noqa: F401 (re-exported)
+from kc_ros.core.params import TABLE
+from kc_ros.io.layout import (cloud_layout, DATATYPE_NAMES, FLOAT_TYPES, joint_state_selection,
+                              NS_PER_S, stamp_parts, trajectory_names, XYZ)
 
 _INT32 = (-2**31, 2**31 - 1)
-
-# PointField datatype -> little-endian numpy type; other datatypes are refused.
-_FLOAT_TYPES = {PointField.FLOAT32: '<f4', PointField.FLOAT64: '<f8'}
-_DATATYPE_NAMES = {1: 'INT8', 2: 'UINT8', 3: 'INT16', 4: 'UINT16', 5: 'INT32', 6: 'UINT32',
-                   7: 'FLOAT32', 8: 'FLOAT64'}
+_INT64 = (-2**63, 2**63 - 1)
 
 _LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
            'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
@@ -47,33 +48,33 @@ def _cloud_dtype(fields, point_step):
     """Structured dtype of one point from ``((name, offset, datatype, count), ...)``."""
     found = {}
     for name, offset, datatype, count in fields:
-        if name in ('x', 'y', 'z'):
+        if name in XYZ:
             if name in found:
                 raise CloudFormatError('fields', f'point cloud has field {name!r} twice')
             found[name] = (offset, datatype, count)
-    missing = [n for n in ('x', 'y', 'z') if n not in found]
+    missing = [n for n in XYZ if n not in found]
     if missing:
         have = [f[0] for f in fields]
         raise CloudFormatError(
             'fields', f'point cloud lacks field(s) {missing}; it has {have}')
     formats, offsets = [], []
-    for name in ('x', 'y', 'z'):
+    for name in XYZ:
         offset, datatype, count = found[name]
-        if datatype not in _FLOAT_TYPES:
-            kind = _DATATYPE_NAMES.get(datatype, 'unknown')
+        if datatype not in FLOAT_TYPES:
+            kind = DATATYPE_NAMES.get(datatype, 'unknown')
             raise CloudFormatError(
                 'datatype', f'field {name!r} has unsupported datatype {datatype} ({kind}); '
                 'expected FLOAT32 (7) or FLOAT64 (8)')
         if count > 1:
             raise CloudFormatError('fields', f'field {name!r} has count {count}, expected 1')
-        fmt = np.dtype(_FLOAT_TYPES[datatype])
+        fmt = np.dtype(FLOAT_TYPES[datatype])
         if offset + fmt.itemsize > point_step:
             raise CloudFormatError(
                 'layout', f'field {name!r} at offset {offset} does not fit in '
                 f'point_step {point_step}')
         formats.append(fmt)
         offsets.append(offset)
-    return np.dtype({'names': ['x', 'y', 'z'], 'formats': formats, 'offsets': offsets,
+    return np.dtype({'names': list(XYZ), 'formats': formats, 'offsets': offsets,
                      'itemsize': point_step})
 
 
@@ -129,7 +130,7 @@ def markers_from_cloud(msg, n_markers):
             'truncated', f'point cloud data has {buf.nbytes} bytes, its layout needs {needed}')
     points = np.ndarray((height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step))
     markers = np.empty((n_markers, 3))
-    for i, name in enumerate(('x', 'y', 'z')):
+    for i, name in enumerate(XYZ):
         markers[:, i] = points[name].ravel()
     # missing: any coordinate NaN or inf, or all three exactly 0 (NaN counts as non-zero)
     missing = ~(np.isfinite(markers).all(axis=1) & markers.any(axis=1))
@@ -151,7 +152,7 @@ def cloud_from_points(points, header, dtype=np.float64, status=None):
     dtype : numpy dtype, optional
         ``np.float64`` (default, point_step 24) or ``np.float32`` (point_step 12).
     status : array_like of int, shape (n,), optional
-        Per-point status (``kc_ros.core.pipeline`` codes: 0 measured, 1 reconstructed,
+        Per-point status (`kc_ros.io.layout.STATUS_CODES`: 0 measured, 1 reconstructed,
         2 solved, 3 unrecoverable, 4 down-weighted), added as a UINT8 field ``status``
         after z; the point is then padded to 4 values (point_step 32 for float64).
 
@@ -165,38 +166,17 @@ def cloud_from_points(points, header, dtype=np.float64, status=None):
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f'points must have shape (n, 3), got {points.shape}')
-    dtype = np.dtype(dtype)
-    if dtype == np.float64:
-        datatype = PointField.FLOAT64
-    elif dtype == np.float32:
-        datatype = PointField.FLOAT32
-    else:
-        raise ValueError(f'dtype must be float32 or float64, got {dtype}')
-    size = dtype.itemsize
-    data = np.ascontiguousarray(points, dtype=dtype.newbyteorder('<'))
+    layout = cloud_layout(dtype, status is not None)
     msg = PointCloud2()
     msg.header = header
     msg.height = 1
     msg.width = points.shape[0]
-    msg.fields = [PointField(name=n, offset=i * size, datatype=datatype, count=1)
-                  for i, n in enumerate(('x', 'y', 'z'))]
+    msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
+                  for f in layout.fields]
     msg.is_bigendian = False
-    msg.is_dense = bool(np.isfinite(data).all())
-    if status is None:
-        msg.point_step = 3 * size
-        msg.data = data.tobytes()
-    else:
-        status = np.asarray(status).reshape(points.shape[0])
-        padded = np.zeros((points.shape[0], 4), dtype.newbyteorder('<'))
-        padded[:, :3] = data
-        raw = padded.view(np.uint8).reshape(points.shape[0], 4 * size)
-        raw[:, 3 * size] = status.astype(np.uint8)
-        raw[:, 3 * size + 1:] = 0
-        msg.fields.append(PointField(name='status', offset=3 * size, datatype=PointField.UINT8,
-                                     count=1))
-        msg.point_step = 4 * size
-        msg.data = raw.tobytes()
-    msg.row_step = msg.point_step * points.shape[0]
+    msg.point_step = layout.point_step
+    msg.row_step = layout.row_step(points.shape[0])
+    msg.data, msg.is_dense = layout.data(points, status)
     return msg
 
 
@@ -220,7 +200,7 @@ def trajectory_from_estimate(est, model, header):
         velocities, accelerations and ``time_from_start`` 0.
 
     """
-    names = list(model.coordinate_names)
+    names = list(trajectory_names(model))
     arrays = [np.asarray(a, dtype=float).ravel() for a in (est.q, est.qd, est.qdd)]
     for label, a in zip(('q', 'qd', 'qdd'), arrays):
         if a.size != len(names):
@@ -289,8 +269,8 @@ def joint_state_from_estimate(est, model, header):
         ``name``, ``position`` (rad), ``velocity`` (rad/s); ``effort`` empty.
 
     """
-    index = np.asarray(model.angle_index, dtype=int)
-    return JointState(header=header, name=list(model.angle_names),
+    names, index = joint_state_selection(model)
+    return JointState(header=header, name=list(names),
                       position=np.asarray(est.q, dtype=float)[index].tolist(),
                       velocity=np.asarray(est.qd, dtype=float)[index].tolist(), effort=[])
 
@@ -357,7 +337,7 @@ def stamp_from_ns(ns):
     convention; times outside the int32 range of ``sec`` raise ``ValueError``.
 
     """
-    sec, nanosec = divmod(int(ns), NS_PER_S)
+    sec, nanosec = stamp_parts(ns)
     if not _INT32[0] <= sec <= _INT32[1]:
         raise ValueError(f'time {ns} ns is outside the range of builtin_interfaces/Time')
     return Time(sec=sec, nanosec=nanosec)
@@ -366,3 +346,54 @@ def stamp_from_ns(ns):
 def stamp_from_sec(t):
     """Build a ``builtin_interfaces/Time`` from seconds, rounded to the nearest nanosecond."""
     return stamp_from_ns(round(float(t) * NS_PER_S))
+
+
+def descriptors():
+    """
+    The ``rcl_interfaces/ParameterDescriptor`` of every parameter, from `params.TABLE`.
+
+    The range of a number is the table's, closed (ROS ranges cannot exclude a bound, so a
+    descriptor range is never stricter than `validate`, which excludes it); the rest of
+    what `validate` checks is said in ``additional_constraints``. A parameter that may be
+    'auto' is dynamically typed (its range then applies to the values that are numbers).
+
+    Returns
+    -------
+    dict
+        Dotted name -> ParameterDescriptor, in the table's order.
+
+    """
+    out = {}
+    for p in TABLE:
+        desc = ParameterDescriptor(name=p.name, description=p.description,
+                                   read_only=p.read_only, dynamic_typing=p.auto,
+                                   additional_constraints=_additional_constraints(p))
+        if p.type is float and (p.low is not None or p.high is not None):
+            lo = -float('inf') if p.low is None else float(p.low)
+            hi = float('inf') if p.high is None else float(p.high)
+            desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
+        elif p.type is int and (p.low is not None or p.high is not None):
+            lo = _INT64[0] if p.low is None else int(p.low) + p.low_open
+            hi = _INT64[1] if p.high is None else int(p.high) - p.high_open
+            desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
+        out[p.name] = desc
+    return out
+
+
+def _additional_constraints(p):
+    parts = []
+    if p.choices or (p.type is float and (p.low_open or p.high_open)):
+        parts.append(p.range_text())
+    text = ', '.join(parts + [text for text in (p.constraint, p.condition) if text])
+    return f"{text} or 'auto'".strip() if p.auto else text
+
+
+def descriptor_range_text(desc):
+    """The range of a descriptor as words (``'>= 0.0'``, ``'in [0.0, 1.0]'``), or ''."""
+    ranges = desc.floating_point_range or desc.integer_range
+    if not ranges:
+        return ''
+    lo, hi = ranges[0].from_value, ranges[0].to_value
+    if hi in (float('inf'), _INT64[1]):
+        return f'>= {lo}'
+    return f'in [{lo}, {hi}]'

@@ -26,7 +26,7 @@ from rclpy.signals import SignalHandlerOptions
 from kc_ros.core.errors import BagError, ParamError
 from kc_ros.io.bagio import BagReader, BagWriter, message_class, qos_profile_from_metadata
 from kc_ros.io.bagio import qos_yaml
-from kc_ros.io.layout import NS_PER_S  # noqa: F401 (re-exported)
+from kc_ros.io.layout import absolute_topic, NS_PER_S
 
 # Deep enough that a recorder busy writing a chunk loses nothing at mocap rates.
 RECORD_DEPTH = 1000
@@ -245,10 +245,6 @@ class RecordResult:
         return '\n'.join(lines)
 
 
-def _absolute(topic):
-    return topic if topic.startswith('/') else '/' + topic
-
-
 def _adapted_qos(infos):
     """Subscription QoS accepting every publisher's offer (rosbag2's rule)."""
     offers = [i.qos_profile for i in infos]
@@ -297,7 +293,7 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
     RecordResult
 
     """
-    wanted = list(dict.fromkeys(_absolute(t) for t in topics))
+    wanted = list(dict.fromkeys(absolute_topic(t) for t in topics))
     if not wanted:
         raise ParamError('topics: give at least one topic to record')
     if duration is not None and not duration > 0:

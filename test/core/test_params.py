@@ -195,6 +195,9 @@ BAD = [
     ({'projection.max_iterations': 'ten'}, r'projection\.max_iterations: must be a finite '
                                            r"number, got 'ten'"),
     ({'qos_depth': 0}, r'qos_depth: must be an integer >= 1, got 0'),
+    ({'tuning.frames': 20}, r'tuning\.frames: must be an integer >= 30, got 20'),
+    ({'kalman.process_noise': 0.0}, r"kalman\.process_noise: must be > 0 or 'auto', got 0\.0"),
+    ({'outliers.threshold': -0.1}, r'outliers\.threshold: must be >= 0 \(0 = off\), got -0\.1'),
     ({'diagnostics_period': -1.0}, r'diagnostics_period: must be > 0, got -1\.0'),
     ({'smoother.damping': False}, r'smoother\.damping: must be a finite number, got False'),
 ]
