@@ -12,7 +12,7 @@ from kc_ros.core.model import load_model
 from kc_ros.core.params import config_path
 from kc_ros.io.bagio import BagWriter
 from kc_ros.io.cdr import FrameEncoder
-from kc_ros.ros.conversions import NS_PER_S
+from kc_ros.io.layout import NS_PER_S
 from kc_ros.studies.benchmark import make_fourbar_trial, PATTERNS
 
 

@@ -4,7 +4,7 @@
 
 from kc_ros.bag.common import json_text
 from kc_ros.io.bagio import BagReader
-from kc_ros.ros.conversions import NS_PER_S
+from kc_ros.io.layout import NS_PER_S
 
 
 def info(path):

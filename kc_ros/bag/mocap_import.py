@@ -10,8 +10,8 @@ from kc_ros.bag.common import CLOUD, INPUT_TOPIC, absolute_topic, as_model
 from kc_ros.core.errors import BagError
 from kc_ros.io.bagio import BagWriter
 from kc_ros.io.cdr import FrameEncoder
+from kc_ros.io.layout import NS_PER_S
 from kc_ros.io.mocap_files import read_mocap
-from kc_ros.ros.conversions import NS_PER_S
 
 
 def import_mocap(src, out_path, model=None, frame_id='world', force=False, topic=INPUT_TOPIC):

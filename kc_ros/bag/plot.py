@@ -11,7 +11,8 @@ from kc_ros.bag.score import trajectories
 from kc_ros.core.errors import BagError, FrameError, ParamError
 from kc_ros.core.model import raw_coordinates  # noqa: F401 (plots' raw values; part of this API)
 from kc_ros.io.bagio import BagReader
-from kc_ros.ros.conversions import markers_from_cloud, NS_PER_S, stamp_to_ns
+from kc_ros.io.layout import NS_PER_S
+from kc_ros.ros.conversions import markers_from_cloud, stamp_to_ns
 from kc_ros.studies.benchmark import central_differences
 
 

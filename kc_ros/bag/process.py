@@ -4,7 +4,6 @@ the input (DESIGN.md, Bag tool). Bags are streamed, never loaded whole.
 """
 
 from dataclasses import dataclass, field
-import math
 from pathlib import Path
 import sys
 import time
@@ -14,19 +13,20 @@ from sensor_msgs.msg import PointCloud2
 
 from kc_ros.bag.common import (CLOUD, INPUT_TOPIC, NODE_NAME, OUTPUT_TOPICS, absolute_topic,
                                as_model, as_params, Progress)
-from kc_ros.core.errors import BagError, FrameError
+from kc_ros.core.errors import BagError
 from kc_ros.core.pipeline import Pipeline
-from kc_ros.core.stats import frame_reason, FrameStats, tuning_report
+from kc_ros.core.stream import Stream
 from kc_ros.io.bagio import BagReader, BagWriter
-from kc_ros.io.cdr import _Cloud, cloud_from_cdr, FrameEncoder
-from kc_ros.ros.conversions import (diagnostics_from_stats, markers_from_cloud, NS_PER_S,
-                                    stamp_from_ns, stamp_to_ns, stamp_to_sec)
+from kc_ros.io.cdr import CdrCloud, cloud_from_cdr, FrameEncoder
+from kc_ros.ros.conversions import (diagnostics_from_stats, markers_from_cloud, stamp_from_ns,
+                                    stamp_to_ns, stamp_to_sec)
 
 
 @dataclass
 class ProcessSummary:
     """
-    What `process` did.
+    What `process` did; the frame counters come from the stream driver
+    (`kc_ros.core.stream.Stream`).
 
     Attributes
     ----------
@@ -184,7 +184,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
             if topic == input_topic:
                 for out_topic, out_data in run.frame(data, log_ns):
                     write(out_topic, out_data, log_ns, log_ns)
-                bar.update(summary.frames_in)
+                bar.update(run.stream.frames_in)
         for out_topic, out_data, log_ns in run.finish(log_ns):
             write(out_topic, out_data, log_ns, log_ns)
         summary.wall_s = time.perf_counter() - start
@@ -201,102 +201,61 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
 
 class _Run:
     """
-    The node's per-frame path over serialized input clouds (one stream).
+    ``kc_bag process`` around the stream driver: serialized clouds in, CDR outputs out.
 
-    ``frame(data, log_ns)`` returns the (topic, CDR bytes) to write for one
-    input message; /diagnostics come about once per ``diagnostics_period`` of
-    bag time, with the node's statistics (`kc_ros.ros.node.FrameStats`).
+    ``frame(data, log_ns)`` returns the (topic, CDR bytes) to write for one input message;
+    /diagnostics come about once per ``diagnostics_period`` of bag time
+    (`kc_ros.core.stream.Stream` with the stamps as its clock).
 
     """
 
     def __init__(self, model, params, input_topic, zero_lag=False):
-        self.model, self.params = model, params
-        self.pipe = Pipeline(model, params, zero_lag=zero_lag)
+        self.model = model
+        self.stream = Stream(Pipeline(model, params, zero_lag=zero_lag), clock=_stamp_ns)
         self.encoder = FrameEncoder(model)
-        self.stats = FrameStats()
-        self.period_ns = int(round(params['diagnostics_period'] * NS_PER_S))
         self.summary = ProcessSummary('', '', input_topic)
         self.input_topic = input_topic
-        self._diag_ns = None    # stamp of the last /diagnostics (or of the first frame)
-        self._last = None       # (stamp ns, log ns) of the last frame with outputs
-        self._since = 0         # frames with outputs since the last /diagnostics
-
-    def _drop(self, reason, exc, stamp_ns):
-        summary = self.summary
-        summary.dropped[reason] = summary.dropped.get(reason, 0) + 1
-        summary.first_drops.setdefault(reason, (stamp_ns, str(exc)))
-        self.stats.dropped[reason] = self.stats.dropped.get(reason, 0) + 1
-        return []
+        self._last_log = 0   # log ns of the last frame with outputs
 
     def frame(self, data, log_ns):
-        summary, stats = self.summary, self.stats
-        summary.frames_in += 1
-        stats.received += 1
         msg = cloud_from_cdr(data)
         if msg is None:
             try:
                 full = deserialize_message(data, PointCloud2)
             except Exception as exc:  # rclpy raises assorted types on bad CDR
-                return self._drop('undecodable', f'cannot deserialize: {exc}', log_ns)
+                return self._encode(self.stream.refuse(
+                    'undecodable', f'cannot deserialize: {exc}', (log_ns, None)), log_ns)
             stamp = full.header.stamp
-            msg = _Cloud(stamp.sec, stamp.nanosec, full.header.frame_id, full.height,
-                         full.width, tuple(full.fields), full.is_bigendian, full.point_step,
-                         full.row_step, full.data)
-        stamp_ns = stamp_to_ns(msg)   # a _Cloud has the stamp's sec and nanosec
-        try:
-            start = time.perf_counter()
-            markers = markers_from_cloud(msg, self.model.n_markers)
-            ests = self.pipe.push(stamp_to_sec(msg), markers, tag=(stamp_ns, msg.frame_id))
-            ms = 1e3 * (time.perf_counter() - start)
-        except FrameError as exc:   # CloudFormatError included
-            return self._drop(frame_reason(exc), exc, stamp_ns)
-        except Exception as exc:    # as the node: a bug must not stop the stream
-            return self._drop('internal_error', repr(exc), stamp_ns)
-        self._late_drops()
-        out = []
-        for est in ests:
-            out += self._outputs(est, ms / len(ests), log_ns)
+            msg = CdrCloud(stamp.sec, stamp.nanosec, full.header.frame_id, full.height,
+                           full.width, tuple(full.fields), full.is_bigendian, full.point_step,
+                           full.row_step, full.data)
+        # a CdrCloud has the stamp's sec and nanosec
+        step = self.stream.push_message(msg, self._arrays, (stamp_to_ns(msg), msg.frame_id))
+        return self._encode(step, log_ns)
+
+    def _arrays(self, msg):
+        return stamp_to_sec(msg), markers_from_cloud(msg, self.model.n_markers)
+
+    def _encode(self, step, log_ns):
+        """The output messages of a step's estimates (stamp and frame id from their tags)."""
+        enc, out = self.encoder, []
+        for item in step.outputs:
+            est = item.estimate
+            head = enc.header(*est.tag)
+            out += [('/consistent/markers', enc.status_cloud(head, est.points,
+                                                             est.point_status)),
+                    ('/consistent/velocities', enc.cloud(head, est.point_velocities)),
+                    ('/consistent/accelerations', enc.cloud(head, est.point_accelerations)),
+                    ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd)),
+                    ('/joint_states', enc.joint_state(head, est.q, est.qd))]
+            self._last_log = log_ns
+            if item.diagnostics is not None:
+                out.append(('/diagnostics', self._diagnostics(item.diagnostics, est.tag)))
         return out
 
-    def _late_drops(self):
-        """Count the held frames that failed when the pipeline processed them."""
-        for (stamp_ns, _), exc in self.pipe.take_late_drops():
-            self._drop(frame_reason(exc), exc, stamp_ns)
-
-    def _outputs(self, est, ms, log_ns):
-        """The output messages of one estimate (its stamp and frame id from its tag)."""
-        summary, stats, enc = self.summary, self.stats, self.encoder
-        stamp_ns, frame_id = est.tag
-        head = enc.header(stamp_ns, frame_id)
-        out = [('/consistent/markers', enc.status_cloud(head, est.points, est.point_status)),
-               ('/consistent/velocities', enc.cloud(head, est.point_velocities)),
-               ('/consistent/accelerations', enc.cloud(head, est.point_accelerations)),
-               ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd)),
-               ('/joint_states', enc.joint_state(head, est.q, est.qd))]
-        summary.frames_out += 1
-        stats.published += 1
-        stats.frame(est, ms)
-        summary.not_converged += not est.converged
-        res, worst = float(est.residual), summary.worst_residual
-        # NaN (a failed projection) is the worst there is
-        if summary.worst_residual_stamp_ns is None or res > worst or (
-                math.isnan(res) and not math.isnan(worst)):
-            summary.worst_residual, summary.worst_residual_stamp_ns = res, stamp_ns
-        self._last = (stamp_ns, log_ns)
-        self._since += 1
-        if self._diag_ns is None:
-            self._diag_ns = stamp_ns
-        elif stamp_ns - self._diag_ns >= self.period_ns:
-            out.append(('/diagnostics', self._diagnostics(stamp_ns)))
-        return out
-
-    def _diagnostics(self, stamp_ns):
-        self._diag_ns, self._since = stamp_ns, 0
+    def _diagnostics(self, values, tag):
         self.summary.diagnostics += 1
-        stats = self.stats.report(self.params['diagnostics_period'])
-        stats.update(model=self.model.name, method=self.params['method'])
-        stats.update(tuning_report(self.pipe))
-        msg = diagnostics_from_stats(stats, stamp_from_ns(stamp_ns), '/' + NODE_NAME,
+        msg = diagnostics_from_stats(values, stamp_from_ns(tag[0]), '/' + NODE_NAME,
                                      self.input_topic)
         return serialize_message(msg)
 
@@ -307,28 +266,38 @@ class _Run:
         Returns (topic, bytes, log ns); the held frames are logged at ``log_ns`` (the last
         input message's).
         """
-        out = []
-        try:
-            ests = self.pipe.flush()
-        except Exception as exc:    # as the node: a bug must not lose the bag
-            ests = []
-            self._drop('internal_error', repr(exc), self._last[0] if self._last else 0)
-        self._late_drops()
-        for est in ests:
-            out += [(t, d, log_ns) for t, d in self._outputs(est, 0.0, log_ns)]
-        self.summary.tuned = dict(self.pipe.tuned)
-        if self.pipe.ekf is not None:
-            self.summary.filter_events = {
-                'repartitions': self.pipe.ekf.repartitions,
-                'projected updates': self.pipe.ekf.nearest_frames,
-                'restarts': self.pipe.ekf_restarts}
-            if self.pipe.lag != 0:
-                self.summary.filter_events['smoothed frames that kept their filtered '
-                                           'estimate'] = self.pipe.smoothing_fallbacks
-        if not self._since:
+        step = self.stream.flush()
+        out = [(t, d, log_ns) for t, d in self._encode(step, log_ns)]
+        self._summarize()
+        if step.diagnostics is None:
             return out
-        stamp_ns, last_log = self._last
-        return out + [('/diagnostics', self._diagnostics(stamp_ns), max(last_log, log_ns or 0))]
+        return out + [('/diagnostics', self._diagnostics(step.diagnostics, self.stream.last_tag),
+                       max(self._last_log, log_ns or 0))]
+
+    def _summarize(self):
+        """The stream's counters, 'auto' values and filter events into the summary."""
+        summary, stream, pipe = self.summary, self.stream, self.stream.pipeline
+        summary.frames_in, summary.frames_out = stream.frames_in, stream.frames_out
+        summary.dropped, summary.not_converged = stream.dropped, stream.not_converged
+        summary.first_drops = {reason: (_stamp_ns(tag), message)
+                               for reason, (tag, message) in stream.first_drops.items()}
+        if stream.worst is not None:
+            summary.worst_residual = stream.worst[0]
+            summary.worst_residual_stamp_ns = _stamp_ns(stream.worst[1])
+        summary.tuned = dict(pipe.tuned)
+        if pipe.ekf is not None:
+            summary.filter_events = {
+                'repartitions': pipe.ekf.repartitions,
+                'projected updates': pipe.ekf.nearest_frames,
+                'restarts': pipe.ekf_restarts}
+            if pipe.lag != 0:
+                summary.filter_events['smoothed frames that kept their filtered '
+                                      'estimate'] = pipe.smoothing_fallbacks
+
+
+def _stamp_ns(tag):
+    """Stamp of a frame's tag, integer ns (0 for none)."""
+    return 0 if tag is None else tag[0]
 
 
 def run(args):

@@ -1,5 +1,5 @@
 """
-Counters of a marker stream for /diagnostics, shared by the node and the bag tool.
+Counters of a marker stream for /diagnostics, kept by `kc_ros.core.stream.Stream`.
 
 No ROS import: `report` returns the ordered key-values that
 `kc_ros.ros.conversions.diagnostics_from_stats` turns into a DiagnosticArray.
@@ -23,7 +23,7 @@ def frame_reason(exc):
 
 
 class FrameStats:
-    """Counters of the stream since the node started, published on /diagnostics."""
+    """Counters of the stream since it started, published on /diagnostics."""
 
     def __init__(self):
         self.received = self.published = self.missed = self.restarts = self.changes = 0

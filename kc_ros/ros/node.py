@@ -1,21 +1,21 @@
 """
-The live node ``kc_node``: a thin shell over `kc_ros.core.pipeline.Pipeline` (DESIGN.md, Topics).
+The live node ``kc_node``: a thin shell over `kc_ros.core.stream.Stream` (DESIGN.md, Topics).
 
-Each ``markers`` cloud is converted, stepped and published with the input's header.
-Parameters are `kc_ros.core.params.SPEC`, checked by the bag tool's `validate` at start and on
-every ``set_parameters``. ``kc_node --ros-args --params-file config/kc_node.yaml``; exit
-status 0 after Ctrl-C or SIGTERM, 2 for invalid parameters or model.
+Each ``markers`` cloud is converted, pushed through the stream (the per-frame driver that
+``kc_bag process`` uses too) and its estimates published with the input's header.
+Parameters are the rows of `kc_ros.core.params.TABLE`, declared with the descriptors made
+from it and checked by the bag tool's `validate` at start and on every ``set_parameters``.
+``kc_node --ros-args --params-file config/kc_node.yaml``; exit status 0 after Ctrl-C or
+SIGTERM, 2 for invalid parameters or model.
 """
 
 import gc
 from pathlib import Path
 import sys
-import time
 from types import MappingProxyType
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException as TypeRefused
 from rclpy.exceptions import InvalidParameterValueException as ValueRefused
@@ -27,27 +27,14 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from trajectory_msgs.msg import JointTrajectory
 
-from kc_ros.core.errors import FrameError, KcError, ParamError
+from kc_ros.core.errors import KcError, ParamError
 from kc_ros.core.model import load_model
-from kc_ros.core.params import AUTO, Params, SPEC, validate
+from kc_ros.core.params import Params, PARAMS, SPEC, validate
 from kc_ros.core.pipeline import Pipeline
-from kc_ros.core.stats import frame_reason, FrameStats, tuning_report
-from kc_ros.ros.conversions import (cloud_from_points, diagnostics_from_stats,
-                                    joint_state_from_estimate, markers_from_cloud, stamp_to_sec,
-                                    trajectory_from_estimate)
-
-INF = float('inf')
-_INT_MAX = 2**63 - 1
-# Descriptor ranges: never stricter than `validate` (it checks open bounds)
-_RANGES = {'smoother.gamma': (0.5, INF), 'smoother.beta': (0.25, INF),
-           'smoother.damping': (0.0, 1.0), 'smoother.lag_frames': (0, _INT_MAX),
-           'tuning.frames': (10, _INT_MAX),
-           'smoother.max_gap': (0.0, INF), 'projection.penalty': (0.0, INF),
-           'projection.tolerance': (0.0, INF), 'diagnostics_period': (0.0, INF),
-           'outliers.threshold': (0.0, INF), 'outliers.iterations': (1, _INT_MAX),
-           'calibration.frames': (0, _INT_MAX), 'projection.max_iterations': (1, _INT_MAX),
-           'qos_depth': (1, _INT_MAX)}
-_READ_ONLY = ('qos_depth',)   # the queues are made once
+from kc_ros.core.stream import Stream
+from kc_ros.ros.conversions import (cloud_from_points, descriptor_range_text, descriptors,
+                                    diagnostics_from_stats, joint_state_from_estimate,
+                                    markers_from_cloud, stamp_to_sec, trajectory_from_estimate)
 
 
 class KcNode(Node):
@@ -73,12 +60,12 @@ class KcNode(Node):
         try:
             self._params = self._declare(params_dir)
             self._model = load_model(self._params.model_path())
-            self._pipeline = Pipeline(self._model, self._params, background_tuning=True)
-            self._pipeline.warm_up()
+            pipeline = Pipeline(self._model, self._params, background_tuning=True)
+            pipeline.warm_up()
         except BaseException:
             self.destroy_node()
             raise
-        self._stats, self._warn = FrameStats(), {}   # reason -> logger: a throttle each
+        self._stream, self._warn = Stream(pipeline), {}   # reason -> logger: a throttle each
         depth = self._params['qos_depth']
         # keep-last, volatile; a best-effort reader matches reliable writers too
         qos_in = QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -99,21 +86,13 @@ class KcNode(Node):
                                f'{self._params["method"]}, input {self._sub.topic_name}')
 
     def _declare(self, params_dir):
-        """Declare every parameter of SPEC; return the validated `Params`."""
+        """Declare every parameter of the table (`descriptors`); return the validated `Params`."""
         values = {}
-        for name, (default, text) in SPEC.items():
-            # 'auto' or a number: a parameter whose type may change
-            desc = ParameterDescriptor(description=text, read_only=name in _READ_ONLY,
-                                       dynamic_typing=name in AUTO)
-            lo, hi = _RANGES.get(name, (None, None))
-            if isinstance(lo, float):
-                desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
-            elif isinstance(lo, int):
-                desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
+        for name, desc in descriptors().items():
             try:
-                values[name] = self.declare_parameter(name, default, desc).value
+                values[name] = self.declare_parameter(name, PARAMS[name].default, desc).value
             except ParameterException as exc:
-                raise self._declare_error(name, default, exc) from None
+                raise self._declare_error(name, desc, exc) from None
         source = self.get_fully_qualified_name()
         unknown = sorted(n for n in self._parameter_overrides if not self.has_parameter(n))
         if unknown:   # rclpy ignores them; load_params refuses them
@@ -121,72 +100,54 @@ class KcNode(Node):
                              f'(known: {", ".join(SPEC)})')
         return Params(MappingProxyType(validate(values, source)), source, params_dir)
 
-    def _declare_error(self, name, default, exc):
+    def _declare_error(self, name, desc, exc):
         """The ParamError for an override rclpy refused (a float needs a point: 40.0)."""
-        value, (lo, hi) = self._parameter_overrides[name].value, _RANGES.get(name, (0, 0))
-        why = f'must be of type {type(default).__name__}' if isinstance(exc, TypeRefused) \
+        value = self._parameter_overrides[name].value
+        why = f'must be of type {PARAMS[name].type.__name__}' if isinstance(exc, TypeRefused) \
             else str(exc)
         if isinstance(exc, ValueRefused):
-            why = f'must be >= {lo}' if hi in (INF, _INT_MAX) else f'must be in [{lo}, {hi}]'
+            why = f'must be {descriptor_range_text(desc)}'
         return ParamError(f'{self.get_fully_qualified_name()}: {name}: {why}, got {value!r}')
 
     def _on_markers(self, msg, info):
-        self._stats.received += 1
-        self._stats.sequence(info.get('publication_sequence_number'))
-        try:
-            start = time.perf_counter()
-            markers = markers_from_cloud(msg, self._model.n_markers)
-            ests = self._pipeline.push(stamp_to_sec(msg.header.stamp), markers,
-                                       tag=msg.header)
-            ms = 1e3 * (time.perf_counter() - start)
-        except FrameError as exc:   # CloudFormatError included
-            return self._drop(frame_reason(exc), msg.header, exc)
-        except Exception as exc:   # a bug must not stop the stream
-            self.get_logger().error(f'internal error: {exc!r}')
-            return self._drop('internal_error', msg.header, exc)
-        for header, exc in self._pipeline.take_late_drops():
-            self._drop(frame_reason(exc), header, exc)
-        for est in ests:
-            self._publish(est, ms / len(ests))
+        stream, n_markers = self._stream, self._model.n_markers
+        stream.stats.sequence(info.get('publication_sequence_number'))
+        self._publish(stream.push_message(msg, lambda m: (
+            stamp_to_sec(m.header.stamp), markers_from_cloud(m, n_markers)), msg.header))
 
     def _collect(self):
-        try:
-            ests = self._pipeline.collect()
-        except Exception as exc:   # a bug must not stop the stream
-            self.get_logger().error(f'internal error: {exc!r}')
-            return
-        for header, exc in self._pipeline.take_late_drops():
-            self._drop(frame_reason(exc), header, exc)
-        for est in ests:
-            self._publish(est, 0.0)
+        self._publish(self._stream.collect())
 
-    def _publish(self, est, ms):
-        """Publish one estimate, with the header of its input message (its tag)."""
-        header, pub, model = est.tag, self._pub, self._pipeline.model
-        pub['consistent/markers'].publish(cloud_from_points(est.points, header,
-                                                            status=est.point_status))
-        pub['consistent/velocities'].publish(cloud_from_points(est.point_velocities, header))
-        pub['consistent/accelerations'].publish(
-            cloud_from_points(est.point_accelerations, header))
-        pub['joint_states'].publish(joint_state_from_estimate(est, model, header))
-        pub['consistent/coordinates'].publish(trajectory_from_estimate(est, model, header))
-        self._stats.published += 1
-        self._stats.frame(est, ms)
+    def _publish(self, step):
+        """Log a step's drops; publish its estimates with their input's header (the tag)."""
+        for drop in step.drops:
+            self._drop(drop)
+        pub, model = self._pub, self._stream.pipeline.model
+        for item in step.outputs:
+            est, header = item.estimate, item.estimate.tag
+            pub['consistent/markers'].publish(cloud_from_points(est.points, header,
+                                                                status=est.point_status))
+            pub['consistent/velocities'].publish(cloud_from_points(est.point_velocities,
+                                                                   header))
+            pub['consistent/accelerations'].publish(
+                cloud_from_points(est.point_accelerations, header))
+            pub['joint_states'].publish(joint_state_from_estimate(est, model, header))
+            pub['consistent/coordinates'].publish(trajectory_from_estimate(est, model, header))
 
-    def _drop(self, reason, header, exc):
-        self._stats.dropped[reason] = self._stats.dropped.get(reason, 0) + 1
+    def _drop(self, drop):
+        """Log a dropped frame: a warning per reason at most once a second."""
+        reason, stamp = drop.reason, getattr(drop.tag, 'stamp', None)
+        if reason == 'internal_error':
+            self.get_logger().error(f'internal error: {drop.message}')
         logger = self._warn.setdefault(reason, rclpy.logging.get_logger(self.get_logger().name))
-        stamp = header.stamp
-        logger.warning(f'dropped frame {stamp.sec}.{stamp.nanosec:09d} ({reason}): {exc}',
+        where = '' if stamp is None else f' {stamp.sec}.{stamp.nanosec:09d}'
+        logger.warning(f'dropped frame{where} ({reason}): {drop.message}',
                        throttle_duration_sec=1.0)
 
     def _diagnose(self):
-        stats = self._stats.report(self._params['diagnostics_period'])
-        stats.update(model=self._model.name, method=self._params['method'])
-        stats.update(tuning_report(self._pipeline))
         self._pub['/diagnostics'].publish(diagnostics_from_stats(
-            stats, self.get_clock().now().to_msg(), self.get_fully_qualified_name(),
-            self._sub.topic_name))
+            self._stream.diagnostics(), self.get_clock().now().to_msg(),
+            self.get_fully_qualified_name(), self._sub.topic_name))
 
     def _on_set_parameters(self, parameters):
         changes = {p.name: p.value for p in parameters if p.name in SPEC}
@@ -204,8 +165,8 @@ class KcNode(Node):
         if params['diagnostics_period'] != self._params['diagnostics_period']:
             self.destroy_timer(self._timer)
             self._timer = self.create_timer(params['diagnostics_period'], self._diagnose)
-        self._params, self._model, self._pipeline = params, model, pipeline
-        self._stats.changes += 1
+        self._params, self._model = params, model
+        self._stream.restart(pipeline)
         self.get_logger().info(f'parameters changed: {changes}; stream state reset')
         return SetParametersResult(successful=True)
 
