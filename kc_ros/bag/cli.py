@@ -15,8 +15,20 @@ import sys
 from kc_ros.core.errors import KcError
 from kc_ros.studies.benchmark import PATTERNS
 
+WINDOW_HELP = ('{what}: seconds from the first frame of the trial (e.g. 1.5; in a bag from '
+               'the log time of its first input frame, not absolute bag time) or frame:N '
+               '(0-based index of a frame of the input); frames from --start up to, not '
+               'including, --end are {verb}')
 EPILOG = ('Exit status: 0 success, 1 process: internal error in some frame, 2 bad input '
           '(message on stderr), 130 interrupted.')
+
+
+def _window(p, verb):
+    """The --start / --end options of a verb that reads a trial."""
+    p.add_argument('--start', metavar='T|frame:N',
+                   help=WINDOW_HELP.format(what='first frame', verb=verb))
+    p.add_argument('--end', metavar='T|frame:N',
+                   help=WINDOW_HELP.format(what='end of the window', verb=verb))
 
 
 def _parser():
@@ -38,6 +50,9 @@ def _parser():
     p.add_argument('--force', action='store_true', help='overwrite OUT')
     p.add_argument('--progress', action=argparse.BooleanOptionalAction, default=None,
                    help='progress bar on stderr (default: when stderr is a terminal)')
+    _window(p, 'processed; the output holds only the window (its frames, their outputs '
+            'and the messages of other topics logged from its first frame up to the next '
+            'frame after it)')
 
     p = sub.add_parser('fourbar', help='the four-bar benchmark as a bag, with ground truth')
     p.add_argument('output', metavar='OUT')
@@ -62,6 +77,7 @@ def _parser():
     p.add_argument('--frame-id', default='world')
     p.add_argument('--topic', default='/markers')
     p.add_argument('--force', action='store_true', help='overwrite OUT')
+    _window(p, 'imported, stamped at their times in the file')
 
     p = sub.add_parser('plot', help='raw vs consistent kinematics and segment errors (PNG)')
     p.add_argument('input', metavar='FILE', help='a processed bag')
@@ -72,12 +88,20 @@ def _parser():
     p.add_argument('--params', metavar='FILE', help='parameters file naming the model')
     p.add_argument('--input-topic', default='/markers')
 
-    p = sub.add_parser('calibrate', help='fill a model\'s open lengths from a static trial')
-    p.add_argument('input', metavar='STATIC', help='a bag of /markers (kc_bag import), TRC or C3D')
+    p = sub.add_parser('calibrate',
+                       help='fill a model\'s open lengths and body shapes from a trial')
+    p.add_argument('input', metavar='TRIAL',
+                   help='static or moving trial: a bag of /markers (kc_bag import), TRC or C3D')
     p.add_argument('--model', required=True, metavar='M', help='model file with open lengths')
     p.add_argument('-o', '--output', required=True, metavar='M_calibrated.yaml')
     p.add_argument('--input-topic', default='/markers')
-    p.add_argument('--frames', type=int, metavar='N', help='use only the first N frames')
+    p.add_argument('--frames', type=int, metavar='N',
+                   help='use only the first N frames (of the window)')
+    p.add_argument('--min-frames', type=int, metavar='N',
+                   help='frames that must see a whole body (its shape) or both ends of an '
+                   'open link; fewer refuse it (default 20, or half the frames used when '
+                   'fewer than 40)')
+    _window(p, 'used')
     p.add_argument('--force', action='store_true', help='overwrite the output')
 
     p = sub.add_parser('replay', help='publish a bag with its recorded timing')

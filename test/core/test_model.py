@@ -447,7 +447,7 @@ def test_calibrate_refuses_too_few_samples():
     with pytest.raises(ModelError, match=re.escape(
             '<dict>: cannot calibrate the distance M1-M4: both points seen in 4 of 10 frames')):
         calibrate(model, markers)
-    calibrated, _ = calibrate(model, markers, min_fraction=0.4)
+    calibrated, _ = calibrate(model, markers, min_frames=4)
     assert not calibrated.needs_calibration
 
 
