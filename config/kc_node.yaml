@@ -33,6 +33,11 @@ kc_node:
       process_noise: auto       # m s^-2.5; jerk noise density of the markers' motion; auto
     tuning:
       frames: 100               # frames held at the start to choose the auto values, >= 30
+    input:
+      max_distance: 0.0         # m; a marker farther than this from its last estimate is missing
+                                # in that frame (so always is one beyond 1e6 m, or farther from
+                                # most other markers than the model allows by 10 model lengths);
+                                # 0 = 1e4 times the model length (its longest distance)
     outliers:
       threshold: 0.0            # m; > 0: a marker farther than this from the consistent model is
                                 # down-weighted (weight (threshold / distance)^2, 0 beyond 3

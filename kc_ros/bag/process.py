@@ -15,9 +15,11 @@ from kc_ros.bag.common import (CLOUD, INPUT_TOPIC, NODE_NAME, OUTPUT_TOPICS, abs
                                as_model, as_params, Progress)
 from kc_ros.core.errors import BagError
 from kc_ros.core.pipeline import Pipeline
+from kc_ros.core.stats import recovery_report
 from kc_ros.core.stream import Stream
 from kc_ros.io.bagio import BagReader, BagWriter
 from kc_ros.io.cdr import CdrCloud, cloud_from_cdr, FrameEncoder
+from kc_ros.io.mocap_trial import FrameWindow
 from kc_ros.ros.conversions import (diagnostics_from_stats, markers_from_cloud, stamp_from_ns,
                                     stamp_to_ns, stamp_to_sec)
 
@@ -52,6 +54,11 @@ class ProcessSummary:
         'causal', 'lag N frames' or 'zero lag'.
     filter_events : dict
         ``method: ekf``: partition changes, projected updates and restarts of the filter.
+    recovery : dict
+        `kc_ros.core.stats.recovery_report`: resets, implausible markers, replaced warm
+        starts (printed when any is not 0).
+    window : str
+        The frames processed with ``--start`` / ``--end`` ('' for all).
 
     """
 
@@ -72,6 +79,8 @@ class ProcessSummary:
     tuned: dict = field(default_factory=dict)
     lag: str = 'causal'
     filter_events: dict = field(default_factory=dict)
+    recovery: dict = field(default_factory=dict)
+    window: str = ''
 
     @property
     def frames_per_second(self):
@@ -84,6 +93,8 @@ class ProcessSummary:
         lines = [f'{self.output}: {self.frames_in} frames in ({self.input_topic}), '
                  f'{self.frames_out} out, {n_drop} dropped',
                  f'  wall time {self.wall_s:.3f} s, {self.frames_per_second:,.0f} frames/s']
+        if self.window:
+            lines.append(f'  window {self.window}')
         for reason, count in sorted(self.dropped.items()):
             stamp, message = self.first_drops[reason]
             lines.append(f'  dropped {count} x {reason} (first at {stamp / 1e9:.9f} s: '
@@ -97,6 +108,8 @@ class ProcessSummary:
             lines.append('  auto values: ' + ', '.join(
                 f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
                 for k, v in self.tuned.items()))
+        if any(v != '0' for v in self.recovery.values()):
+            lines.append('  recovery: ' + ', '.join(f'{k} {v}' for k, v in self.recovery.items()))
         if self.filter_events:
             lines.append('  ekf: ' + ', '.join(f'{v} {k}' for k, v in self.filter_events.items()))
         extra = f', {self.replaced} old output messages replaced' if self.replaced else ''
@@ -106,7 +119,7 @@ class ProcessSummary:
 
 
 def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC, force=False,
-            progress=None, zero_lag=False):
+            progress=None, zero_lag=False, start=None, end=None):
     """
     Run the node's pipeline over every frame of a bag and write the outputs beside the input.
 
@@ -128,6 +141,12 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         Smooth the whole trial both ways (RTS smoother for ekf, a constant-acceleration
         RTS smoother per coordinate otherwise) before the projection; every output is
         written after the last input frame is read.
+    start, end : str or float, optional
+        Only the frames from `start` up to (not including) `end`: seconds from the first
+        frame of the input topic (its log time), or ``'frame:N'`` (0-based index of its
+        messages). The output then holds only that window: its frames, their outputs and
+        the messages of other topics logged from its first frame up to the next frame
+        after it (`kc_ros.io.mocap_trial.FrameWindow.messages`).
 
     Returns
     -------
@@ -141,6 +160,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         no output is left behind then.
 
     """
+    window = FrameWindow(start, end)
     params = as_params(params)
     model = as_model(model, params)
     input_topic = absolute_topic(input_topic)
@@ -158,6 +178,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
                        f'{topics[input_topic].msg_type}, not {CLOUD}')
     if reader.error:
         raise BagError(f'{reader.error}; {out_path} not written')
+    window.check(topics[input_topic].message_count)   # frame:N now, seconds when read
     run = _Run(model, params, input_topic, zero_lag=zero_lag)
     summary = run.summary
     lag = params['smoother.lag_frames']
@@ -175,19 +196,21 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
             writer.add_topic(topic, msg_type, depth=params['qos_depth'])
         write = writer.write_serialized
         log_ns = 0
-        for topic, data, log_ns, publish_ns in reader.messages(decode=False):
+        for topic, data, log_ns, publish_ns in window.messages(reader.messages(decode=False),
+                                                               input_topic):
             if topic in OUTPUT_TOPICS:
                 summary.replaced += 1
                 continue
             write(topic, data, log_ns, publish_ns)
             summary.messages_copied += 1
             if topic == input_topic:
-                for out_topic, out_data in run.frame(data, log_ns):
-                    write(out_topic, out_data, log_ns, log_ns)
+                for out_topic, out_data, out_ns in run.frame(data, log_ns):
+                    write(out_topic, out_data, out_ns, out_ns)
                 bar.update(run.stream.frames_in)
         for out_topic, out_data, log_ns in run.finish(log_ns):
             write(out_topic, out_data, log_ns, log_ns)
         summary.wall_s = time.perf_counter() - start
+        summary.window = window.report()
         writer.close()
     except BaseException as exc:
         writer.abort()
@@ -203,9 +226,12 @@ class _Run:
     """
     ``kc_bag process`` around the stream driver: serialized clouds in, CDR outputs out.
 
-    ``frame(data, log_ns)`` returns the (topic, CDR bytes) to write for one input message;
-    /diagnostics come about once per ``diagnostics_period`` of bag time
-    (`kc_ros.core.stream.Stream` with the stamps as its clock).
+    ``frame(data, log_ns)`` returns the (topic, CDR bytes, log ns) to write for one input
+    message; /diagnostics come about once per ``diagnostics_period`` of bag time
+    (`kc_ros.core.stream.Stream` with the stamps as its clock). A frame's outputs are logged
+    when a stream without holds would have given them: at the log time of the input
+    ``smoother.lag_frames`` after it (its own, causal), the current one at the latest. So
+    the frames held for the 'auto' values, released together, keep their own log times.
 
     """
 
@@ -216,6 +242,9 @@ class _Run:
         self.summary = ProcessSummary('', '', input_topic)
         self.input_topic = input_topic
         self._last_log = 0   # log ns of the last frame with outputs
+        self._lag = None if zero_lag else params['smoother.lag_frames']
+        self._logs = []      # log ns of each input frame pushed
+        self._index = {}     # its stamp (ns) -> position in _logs
 
     def frame(self, data, log_ns):
         msg = cloud_from_cdr(data)
@@ -230,27 +259,46 @@ class _Run:
                            full.width, tuple(full.fields), full.is_bigendian, full.point_step,
                            full.row_step, full.data)
         # a CdrCloud has the stamp's sec and nanosec
-        step = self.stream.push_message(msg, self._arrays, (stamp_to_ns(msg), msg.frame_id))
+        tag = (stamp_to_ns(msg), msg.frame_id)
+        before = self._index.get(tag[0])
+        self._index[tag[0]] = len(self._logs)
+        self._logs.append(log_ns)
+        step = self.stream.push_message(msg, self._arrays, tag)
+        if step.drops and step.drops[0].tag is tag and before is not None:
+            self._index[tag[0]] = before    # a refused repeat: the stamp stays its first's
         return self._encode(step, log_ns)
+
+    def _log_time(self, tag, log_ns):
+        """Log ns of a frame's outputs (see the class): ``log_ns`` is the current one."""
+        i = self._index.get(tag[0])
+        if i is None or self._lag is None or i + self._lag >= len(self._logs):
+            return log_ns
+        return min(self._logs[i + self._lag], log_ns)
 
     def _arrays(self, msg):
         return stamp_to_sec(msg), markers_from_cloud(msg, self.model.n_markers)
 
     def _encode(self, step, log_ns):
-        """The output messages of a step's estimates (stamp and frame id from their tags)."""
+        """
+        The output messages of a step's estimates (stamp and frame id from their tags), as
+        (topic, bytes, log ns).
+        """
         enc, out = self.encoder, []
         for item in step.outputs:
             est = item.estimate
             head = enc.header(*est.tag)
+            at = self._log_time(est.tag, log_ns)
             out += [('/consistent/markers', enc.status_cloud(head, est.points,
-                                                             est.point_status)),
-                    ('/consistent/velocities', enc.cloud(head, est.point_velocities)),
-                    ('/consistent/accelerations', enc.cloud(head, est.point_accelerations)),
-                    ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd)),
-                    ('/joint_states', enc.joint_state(head, est.q, est.qd))]
-            self._last_log = log_ns
+                                                             est.point_status), at),
+                    ('/consistent/velocities', enc.cloud(head, est.point_velocities), at),
+                    ('/consistent/accelerations', enc.cloud(head, est.point_accelerations),
+                     at),
+                    ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd),
+                     at),
+                    ('/joint_states', enc.joint_state(head, est.q, est.qd), at)]
+            self._last_log = max(self._last_log, at)
             if item.diagnostics is not None:
-                out.append(('/diagnostics', self._diagnostics(item.diagnostics, est.tag)))
+                out.append(('/diagnostics', self._diagnostics(item.diagnostics, est.tag), at))
         return out
 
     def _diagnostics(self, values, tag):
@@ -263,11 +311,11 @@ class _Run:
         """
         The frames still held (lag, zero-lag, tuning), then the closing /diagnostics.
 
-        Returns (topic, bytes, log ns); the held frames are logged at ``log_ns`` (the last
-        input message's).
+        Returns (topic, bytes, log ns); the frames held to the end are logged at ``log_ns``
+        (the last input message's), or earlier by the rule of the class.
         """
         step = self.stream.flush()
-        out = [(t, d, log_ns) for t, d in self._encode(step, log_ns)]
+        out = self._encode(step, log_ns)
         self._summarize()
         if step.diagnostics is None:
             return out
@@ -285,6 +333,7 @@ class _Run:
             summary.worst_residual = stream.worst[0]
             summary.worst_residual_stamp_ns = _stamp_ns(stream.worst[1])
         summary.tuned = dict(pipe.tuned)
+        summary.recovery = recovery_report(pipe)
         if pipe.ekf is not None:
             summary.filter_events = {
                 'repartitions': pipe.ekf.repartitions,
@@ -308,7 +357,7 @@ def run(args):
         params = load_params(params, dict(parse_override(o) for o in args.param))
     summary = process(args.input, args.output, params=params, model=args.model,
                       input_topic=args.input_topic, force=args.force, progress=args.progress,
-                      zero_lag=args.zero_lag)
+                      zero_lag=args.zero_lag, start=args.start, end=args.end)
     print(summary.format())
     if summary.dropped.get('internal_error'):
         print(f'kc_bag process: {summary.dropped["internal_error"]} frames failed with an '

@@ -18,6 +18,21 @@ The 'auto' parameter values, chosen from the first frames of a stream.
 * ``kalman.*: auto`` for the per-coordinate smoother (a lag with kcp, kc, raw):
   the residual analysis's noise level and cut-off, mapped to a jerk noise by
   `kc_ros.core.kalman.process_noise_from_cutoff`.
+
+A second noise level is measured on the model, not on the motion: the raw markers'
+violation of the known distances (`constraint_noise`: the RMS of
+|x_i - x_j| - L per measured end, the SD of a marker coordinate along the links), which a
+fast motion does not inflate and a coloured corruption (sinusoids, soft-tissue wobble) does
+not hide. The residual analysis sees only white noise: its intercept is far below the
+constraint level when the corruption is coloured (`COLOURED_RATIO`). Both searches then
+assume what does not hold (white noise, so that the markers ahead and the innovations are
+independent of the estimate: a filter that follows a sinusoid predicts it well), and fall
+back to a conservative choice instead, reported as ``fallback`` with the reason: the paper's
+Newmark pair (`FALLBACK_NEWMARK`, as a cut-off and damping at its 100 Hz) for the smoother
+when its output predicts the markers closer than the corruption's size. For the EKF no safe
+prior was found on the family (a fixed cut-off lags a fast motion so much that the EKF
+leaves it; the smoothest cut-off near the best likelihood did the same): the likelihood
+choice is kept and ``fallback`` says it is not safe.
 """
 
 import math
@@ -25,8 +40,9 @@ import math
 import numpy as np
 
 from kc_ros.core.errors import FrameError
+from kc_ros.core.frames import time_step
 from kc_ros.core.kalman import cutoff_from_process_noise, process_noise_from_cutoff
-from kc_ros.core.smoother import newmark_from_cutoff
+from kc_ros.core.smoother import cutoff_from_newmark, newmark_from_cutoff
 from kc_ros.core.tuning import residual_analysis
 
 # The parameters an 'auto' choice sets (smoother.damping with smoother.cutoff_hz).
@@ -49,6 +65,14 @@ SMOOTHER_CUTOFFS_HZ = (0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 13.0, 
 SMOOTHER_DAMPINGS = (0.5, 0.707, 1.0)
 PREDICTION_HORIZON_S = 0.03
 _PREDICTION_BURN_IN = 10
+# The corruption is taken as coloured when the residual analysis's (white) noise level is
+# below this fraction of the constraint noise level (white noise: both agree within ~10 %).
+COLOURED_RATIO = 0.5
+# The fewest distance residuals `constraint_noise` estimates a level from.
+MIN_CONSTRAINT_SAMPLES = 20
+# The smoother's prior when no data-driven choice is safe: the paper's (gamma, beta) at its
+# step size (2.57 Hz, damping 0.24).
+FALLBACK_NEWMARK = (3.5, 40.0, 0.01)
 
 
 def _marker_columns(model, held):
@@ -58,6 +82,42 @@ def _marker_columns(model, held):
         if f[2] is not None:
             X[k][np.asarray(f[2], float) <= 0] = np.nan
     return X.reshape(len(held), -1)
+
+
+def constraint_noise(model, held):
+    """
+    The SD of a marker coordinate from the raw markers' violation of the known distances.
+
+    For a distance between two markers (or a marker and a fixed point) of length L, the
+    residual |x_i - x_j| - L is, to first order, the difference of the two ends' noise
+    along the link: variance 2 sigma^2 (sigma^2 with a fixed end). The level is
+    sqrt(mean(r^2 / k)) over the frames and distances (k measured ends), the largest 1 %
+    left out (glitches); distances to unmeasured points or of open length do not count.
+
+    Returns
+    -------
+    float or None
+        Metres; None with fewer than `MIN_CONSTRAINT_SAMPLES` residuals.
+
+    """
+    dim = model.dimension
+    X = np.array([np.asarray(f[1], float)[:, :dim] for f in held])
+    for k, f in enumerate(held):
+        if f[2] is not None:
+            X[k][np.asarray(f[2], float) <= 0] = np.nan
+    n_markers, n_points = model.n_markers, model.n_points
+    fixed = np.asarray(model.fixed, float).reshape(-1, 3)[:, :dim]
+    samples = []
+    for (i, j), length in zip(model.constraints.pairs, model.constraints.lengths):
+        if not np.isfinite(length) or n_markers <= i < n_points or n_markers <= j < n_points:
+            continue
+        ends = [X[:, p] if p < n_markers else fixed[p - n_points] for p in (i, j)]
+        r = np.linalg.norm(ends[0] - ends[1], axis=-1) - length
+        samples.append(r[np.isfinite(r)] ** 2 / (int(i < n_markers) + int(j < n_markers)))
+    samples = np.sort(np.concatenate(samples)) if samples else np.array([])
+    if samples.size < MIN_CONSTRAINT_SAMPLES:
+        return None
+    return float(np.sqrt(np.mean(samples[:int(math.ceil(0.99 * samples.size))])))
 
 
 def choose(model, params, auto, held, make_pipeline):
@@ -80,13 +140,17 @@ def choose(model, params, auto, held, make_pipeline):
     -------
     dict
         The chosen values under their parameter names, plus what was measured:
-        ``residual_cutoff_hz``, ``residual_noise`` (m), ``frames``, and for the
+        ``residual_cutoff_hz``, ``residual_noise`` (m), ``constraint_noise`` (m, when the
+        model has known distances between measured points), ``frames``, and for the
         smoother ``smoother.gamma``/``smoother.beta`` at the median step, for the
-        Kalman filters ``kalman.cutoff_hz`` (the equivalent cut-off).
+        Kalman filters ``kalman.cutoff_hz`` (the equivalent cut-off); ``fallback`` (the
+        reason) when prior values replaced the searches.
 
     """
     t = np.array([f[0] for f in held], float)
-    h = float(np.median(np.diff(t))) if len(t) > 1 else 0.01
+    # steps rounded as the estimators round them: no choice depends on a stamp's last bit
+    h = float(np.median([time_step(b, a) for a, b in zip(t[:-1], t[1:])])) \
+        if len(t) > 1 else 0.01
     out = {'frames': len(held)}
     try:
         ra = residual_analysis(_marker_columns(model, held), h)
@@ -96,9 +160,25 @@ def choose(model, params, auto, held, make_pipeline):
         cutoff, noise = 6.0, 0.0
     cutoff = min(cutoff, MAX_CUTOFF_RATIO / h)
     out['residual_cutoff_hz'], out['residual_noise'] = cutoff, noise
+    level = constraint_noise(model, held)
+    coloured = level is not None and noise < COLOURED_RATIO * level
+    if level is not None:
+        # Reported, not used as the EKF's centre: centring the grid on it measured worse on
+        # the family (29 % of members meeting the targets against 38 %, bench/auto_family.py).
+        out['constraint_noise'] = level
+    if coloured:
+        out['fallback'] = (f'coloured corruption: white-noise level {out["residual_noise"]:.3g}'
+                           f' m, constraint level {level:.3g} m; '
+                           + ('the likelihood assumes white noise, its choice is not safe'
+                              if params['method'] == 'ekf' else "the paper's Newmark pair"))
     noise = max(noise, NOISE_FLOOR * model.length_scale)
     if 'smoother.cutoff_hz' in auto:
         fc, damping, out['prediction_error'] = _best_prediction(held, h, make_pipeline)
+        # Markers predicted closer than the corruption's own size: the output follows it.
+        if coloured and out['prediction_error'] < model.dimension * (COLOURED_RATIO * level) ** 2:
+            fc, damping = (float(x) for x in cutoff_from_newmark(*FALLBACK_NEWMARK))
+        elif coloured and params['method'] != 'ekf' and 'kalman.process_noise' not in auto:
+            del out['fallback']
         gamma, beta = newmark_from_cutoff(fc, damping, h)
         out.update({'smoother.cutoff_hz': fc, 'smoother.damping': damping,
                     'smoother.gamma': gamma, 'smoother.beta': beta})
@@ -141,7 +221,7 @@ def prediction_error(estimates, held, ahead):
     errors = []
     for k in range(_PREDICTION_BURN_IN, len(estimates) - ahead):
         e, (t1, m1, w1, _) = estimates[k], held[k + ahead]
-        s = t1 - e.t
+        s = time_step(t1, e.t)
         n = m1.shape[0]
         dim = m1.shape[1] if m1.shape[1] < 3 else 3
         pred = (e.points[:n, :dim] + s * e.point_velocities[:n, :dim]

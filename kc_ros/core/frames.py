@@ -12,14 +12,39 @@ from dataclasses import replace
 import math
 
 import numpy as np
+from scipy.sparse.csgraph import shortest_path
 
 from kc_ros.core.errors import FrameError
 from kc_ros.core.model import fill_from_shapes, point_table
 from kc_ros.core.projector import angle_function
+from kc_ros.core.raw_points import assemble_unseen
+
+# Beyond this (m) a coordinate is no position of anything measured: not a measurement.
+ABSOLUTE_BOUND = 1.0e6
+# input.max_distance 0: this many model lengths from the last estimate.
+DISTANCE_LENGTHS = 1.0e4
+# A marker farther from most other seen points than the model's lengths allow, by more
+# than this many model lengths, is not where any marker of the model can be.
+REACH_SLACK_LENGTHS = 10.0
 
 
 def _wrap(x):
     return (x + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def time_step(t, t_prev):
+    """
+    Seconds from ``t_prev`` to ``t``, rounded to the nanosecond (the stamps' resolution).
+
+    A stamp in float seconds is off its integer nanoseconds by rounding (``ns * 1e-9`` and
+    ``sec + nanosec / 1e9`` can differ by an ulp); rounding the difference gives every
+    conversion the same h, so that no result depends on the last bit of a stamp (exactly
+    for stamps below 2^20 s, as stamps counted from a trial's start are; larger ones keep
+    h to a few ulps of t). A step under half a nanosecond is kept unrounded.
+    """
+    d = float(t) - float(t_prev)
+    ns = round(d * 1e9)
+    return ns / 1e9 if ns >= 1 else d
 
 
 def check_frame(model, t, markers, after=None):
@@ -98,12 +123,18 @@ class FrameBuilder:
     model : Model
     max_gap : float
         Seconds between frames beyond which a frame restarts the estimator.
+    max_distance : float
+        ``input.max_distance``: a marker farther than this from its last estimate is
+        missing (0: `DISTANCE_LENGTHS` model lengths).
 
     """
 
-    def __init__(self, model, max_gap):
+    def __init__(self, model, max_gap, max_distance=0.0):
         self.model = model
         self.max_gap = max_gap
+        self.max_distance = max_distance or DISTANCE_LENGTHS * model.length_scale
+        self.implausible = 0     # marker samples treated as missing by `screen`
+        self._reach = self._reach_bounds()
         dim = model.dimension
         self._n_pc = model.n_points * dim
         self._angle_slice = slice(self._n_pc, model.n_coords)
@@ -122,6 +153,56 @@ class FrameBuilder:
         """The next frame restarts the estimator (after frames held for tuning)."""
         self.last_t = None
 
+    def _reach_bounds(self):
+        """
+        Farthest two markers (or a marker and a fixed point) can be apart, plus the slack.
+
+        The shortest path through the model's distances bounds the distance of two points
+        (triangle inequality); inf where no path of distances joins them.
+        """
+        model = self.model
+        n_all = model.n_points + len(model.fixed_names)
+        graph = np.zeros((n_all, n_all))
+        for (i, j), length in zip(model.pairs, model.lengths):
+            if np.isfinite(length) and length > 0:
+                graph[i, j] = graph[j, i] = length if graph[i, j] == 0 else \
+                    min(graph[i, j], length)
+        D = shortest_path(graph, directed=False)
+        keep = list(range(model.n_markers)) + list(range(model.n_points, n_all))
+        return D[np.ix_(keep, keep)] + REACH_SLACK_LENGTHS * model.length_scale
+
+    def screen(self, m, reference=None):
+        """
+        The frame's markers with the implausible ones made missing (NaN).
+
+        Implausible: a coordinate beyond `ABSOLUTE_BOUND`, a marker farther than
+        ``max_distance`` from its last estimate (``reference``, (n_markers, dim), NaN where
+        there is none), or one farther from most other seen markers and fixed points than
+        the model allows (`_reach_bounds`). Returns ``m`` itself when all are plausible.
+        """
+        model, dim = self.model, self.model.dimension
+        X = m[:, :dim]
+        with np.errstate(invalid='ignore', over='ignore'):
+            seen = np.isfinite(X).all(axis=1)
+            bad = seen & ~(np.abs(X) <= ABSOLUTE_BOUND).all(axis=1)
+            if reference is not None:
+                bad |= seen & (np.linalg.norm(X - reference, axis=1) > self.max_distance)
+            ok = seen & ~bad
+            if ok.sum() + len(model.fixed_names) >= 2:
+                pts = np.concatenate((np.where(ok[:, None], X, np.nan),
+                                      model.fixed[:, :dim]))
+                d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+                valid = np.isfinite(d) & np.isfinite(self._reach)
+                far = valid & (d > self._reach)
+                votes = far.sum(axis=1)[:model.n_markers]
+                bad |= ok & (2 * votes > valid.sum(axis=1)[:model.n_markers])
+        if not bad.any():
+            return m
+        self.implausible += int(bad.sum())
+        out = np.array(m, float)
+        out[bad] = np.nan
+        return out
+
     def _point_partners(self):
         partners = [set() for _ in range(self.model.n_points)]
         for ia, ib in self.model.pairs:
@@ -139,20 +220,27 @@ class FrameBuilder:
         if weights is not None:
             weights = np.asarray(weights, float).reshape(model.n_markers)
             seen &= weights > 0
-        restart = self.last_t is None or (t - self.last_t) > self.max_gap
-        h = 0.0 if self.last_t is None else t - self.last_t
+        h = 0.0 if self.last_t is None else time_step(t, self.last_t)
+        restart = self.last_t is None or h > self.max_gap
         n = model.n_coords
         q_star = np.full(n, np.nan)
         measured = np.zeros(n, bool)
         q_star[:self._marker_cols] = np.where(seen[:, None], X, np.nan).ravel()
         measured[:self._marker_cols] = np.repeat(seen, dim)
-        guess = self.first_guess(q_star, seen) if self._angle_ref is None else None
+        guess = None
+        if self._angle_ref is None:
+            guess, placed = self.first_guess(q_star, seen, placed=True)
         if model.n_angles:
-            # Raw angles from the raw markers, unwrapped against the previous value.
+            # Raw angles from the raw markers, unwrapped against the previous value (a
+            # first guess the markers do not determine is no reference: the raw value
+            # in (-pi, pi] is taken, as a stream starting there would).
             phi = self.angles(q_star)
-            ref = guess[self._angle_slice] if self._angle_ref is None else self._angle_ref
+            if self._angle_ref is None:
+                ref = np.where(placed[self._angle_slice], guess[self._angle_slice], np.nan)
+            else:
+                ref = self._angle_ref
             ok = np.isfinite(phi)
-            raw = ref + _wrap(phi - ref)
+            raw = np.where(np.isfinite(ref), ref + _wrap(phi - ref), phi)
             q_star[self._angle_slice] = np.where(ok, raw, np.nan)
             measured[self._angle_slice] = ok
             self._angle_ref = np.where(ok, raw, ref)
@@ -167,8 +255,15 @@ class FrameBuilder:
         self._count += 1
         return frame
 
-    def first_guess(self, q_star, seen):
-        """Start values for the first frame: body shapes, then rules, then neighbours."""
+    def first_guess(self, q_star, seen, placed=False):
+        """
+        Start values from one frame's markers: body shapes, rules, assembly, neighbours.
+
+        Points the markers place (seen, fitted by the body shapes or by a rule) come
+        first; the bodies they do not determine are assembled onto them by their shapes
+        (`assemble_unseen`), then a point without a shape goes next to its neighbours.
+        With ``placed``, also returns which coordinates the markers determine (bool).
+        """
         model, dim = self.model, self.model.dimension
         guess = q_star.copy()
         P = np.full((model.n_points, 3), np.nan)
@@ -184,6 +279,9 @@ class FrameBuilder:
                                     q_star[:self._marker_cols].reshape(1, -1, dim))[0]
                 todo = ~np.isfinite(P).all(axis=1)
                 P[todo] = table[:model.n_points][todo]
+        from_markers = np.isfinite(P[:model.n_points]).all(axis=1)
+        if model.shapes and not from_markers.all():
+            assemble_unseen(model, P)
         known = np.isfinite(P).all(axis=1)
         rng = np.random.default_rng(0)
         for _ in range(3):     # neighbours of neighbours for chains of unknown points
@@ -201,4 +299,12 @@ class FrameBuilder:
         if model.n_angles:
             phi = self.angles(guess)
             guess[self._angle_slice] = np.nan_to_num(phi)
-        return guess
+        if not placed:
+            return guess
+        mask = np.zeros(model.n_coords, bool)
+        mask[:self._n_pc] = np.repeat(from_markers, dim)
+        if model.n_angles:
+            P0 = np.where(np.repeat(from_markers, dim), guess[:self._n_pc], np.nan)
+            mask[self._angle_slice] = np.isfinite(self.angles(np.concatenate(
+                (P0, guess[self._angle_slice]))))
+        return guess, mask

@@ -226,6 +226,11 @@ class CoordinateKalman:
         self.lag = FixedLag(keep) if keep != 0 else None
         self.reset()
 
+    def healthy(self, bound):
+        """Whether the state is finite, with positions within +-bound."""
+        return bool(np.isfinite(self.x).all() and np.isfinite(self.P).all()
+                    and (np.abs(self.x[:, 0]) <= bound).all())
+
     def reset(self):
         """Forget the stream."""
         self.x = None        # (n, 3)
@@ -255,9 +260,13 @@ class CoordinateKalman:
             self.lag.push(self.x.T.ravel(), None, None, tag)
         return self.x[:, 0].copy(), self.x[:, 1].copy(), self.x[:, 2].copy()
 
-    def step(self, h, z, tag=None):
+    def step(self, h, z, tag=None, fresh=None, sd=(10.0, 100.0)):
         """
         Predict over h seconds and update with the measurements z (NaN = none).
+
+        ``fresh`` (bool, shape (n,)): coordinates that start again at their measurement
+        here, with the priors of `start` (``sd``), as in a stream starting at this frame
+        (the backward pass does not cross this frame for them).
 
         Returns
         -------
@@ -274,9 +283,19 @@ class CoordinateKalman:
         gain = np.where(ok[:, None], Pp[:, :, 0] / s[:, None], 0.0)       # K = P H^T / S
         x = xp + gain * innovation[:, None]
         P = Pp - gain[:, :, None] * Pp[:, 0, None, :]                      # P - K H P
+        if fresh is not None:
+            fresh = np.asarray(fresh, bool) & ok
+            x[fresh] = 0.0
+            x[fresh, 0] = z[fresh]
+            P[fresh] = 0.0
+            P[fresh, 0, 0] = self.r[fresh]
+            P[fresh, 1, 1] = sd[0] ** 2
+            P[fresh, 2, 2] = sd[1] ** 2
         if self.lag is not None:
             # C = P_f F^T Pp^-1 per coordinate, block-diagonal over the stacked state.
             C = np.linalg.solve(Pp, (self.P @ F.T).transpose(0, 2, 1)).transpose(0, 2, 1)
+            if fresh is not None:
+                C[fresh] = 0.0     # x_s = x_f there: nothing after it smooths what was before
             self.lag.push(x.T.ravel(), xp.T.ravel(), _block_diagonal(C), tag)
         self.x, self.P = x, P
         return x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy()

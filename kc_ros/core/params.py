@@ -185,6 +185,10 @@ TABLE = (
     Param('tuning.frames', int, 100, "held at the start of a stream (and after a restart of "
           "the tuning) to choose the 'auto' values, then processed", unit='frames',
           low=MIN_TUNING_FRAMES),
+    Param('input.max_distance', _F, 0.0, 'a marker farther than this from its last estimate '
+          'is treated as missing in that frame, and so always is one beyond 1e6 m or farther '
+          'from most other markers than the model allows by 10 model lengths (its longest '
+          'distance); 0 = 1e4 model lengths', unit='m', low=0.0, hint='0 = 1e4 model lengths'),
     Param('outliers.threshold', _F, 0.0, '> 0: a marker farther than this from the consistent '
           'model is down-weighted (weight (threshold / distance)^2, 0 beyond 3 thresholds) and '
           'the frame projected again; 0 = off', unit='m', low=0.0, hint='0 = off'),

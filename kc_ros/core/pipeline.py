@@ -112,8 +112,8 @@ class Pipeline:
         self.projector = Projector(model, 'kcp' if self.method == 'ekf' else self.method,
                                    p['projection.penalty'], p['projection.tolerance'],
                                    p['projection.max_iterations'])
-        self._frames = FrameBuilder(model, self.max_gap)
-        self._track = Track(self._frames.first_guess)
+        self._frames = FrameBuilder(model, self.max_gap, p['input.max_distance'])
+        self._track = Track(self._frames.first_guess, model, self._frames.angles)
         self._projection = FrameProjection(model, self.projector, self.outlier_threshold,
                                            self.outlier_iterations)
         self._make_estimator()
@@ -128,7 +128,7 @@ class Pipeline:
                                       self._track, self._projection)
         elif self.kalman_smoother:
             self._estimator = KalmanPath(self.model, self.lag, (sd, jerk), self._track,
-                                         self._projection)
+                                         self._projection, self.max_gap)
         else:
             self._estimator = NewmarkPath(self.model, self.smoother, self._track,
                                           self._projection)
@@ -167,6 +167,21 @@ class Pipeline:
     def smoothing_fallbacks(self):
         """Smoothed EKF frames that kept the filtered estimate."""
         return self._report('smoothing_fallbacks')
+
+    @property
+    def resets(self):
+        """Frames whose estimator state was unusable (not finite, absurd) and restarted."""
+        return self._report('resets')
+
+    @property
+    def implausible_markers(self):
+        """Marker samples treated as missing as implausible (`FrameBuilder.screen`)."""
+        return 0 if self.projector is None else self._frames.implausible
+
+    @property
+    def warm_starts_replaced(self):
+        """Warm starts replaced by the markers' first guess (`Track`)."""
+        return 0 if self.projector is None else self._track.replaced
 
     def _report(self, name):
         return 0 if self._estimator is None else self._estimator.report().get(name, 0)
@@ -261,6 +276,7 @@ class Pipeline:
         t, m = self.check_frame(t, markers)
         if self.projector is None:
             self._collect_calibration(t, m)
+        m = self._frames.screen(m, self._track.reference())
         check_markers(self.model, m, weights)
         if not self._tuned_now:
             self._held.append((t, m, weights, tag))

@@ -96,6 +96,49 @@ def fill_from_shapes(model, P, average=False):
     return P
 
 
+def assemble_unseen(model, P):
+    """
+    Place the unknown points of bodies that `fill_from_shapes` cannot fit, in place.
+
+    A start for the projection where the markers do not determine a body: its shape is
+    put where its known points are (two or more: the rigid motion that best fits them;
+    one: translated onto it), body after body along the joints, and a body without any
+    known point that touches no placed body gets its shape as calibrated, next to what
+    is placed. For a tree of bodies joined at single points the result is an assembly
+    (every body rigid, every joint closed), from which the projection converges; the
+    points placed this way are not determined by the markers.
+
+    Returns
+    -------
+    ndarray
+        P itself.
+
+    """
+    index = {n: i for i, n in enumerate(model.point_names)}
+    known = np.isfinite(P).all(axis=1)
+    todo = []
+    for bname, shape in model.shapes.items():
+        members = model.bodies[bname]
+        cols = [k for k, n in enumerate(members) if n in index]
+        todo.append((shape[cols], np.array([index[members[k]] for k in cols], int)))
+    while todo:
+        counts = [int(known[rows].sum()) for _, rows in todo]
+        best = int(np.argmax(counts))
+        shape, rows = todo.pop(best)
+        ok = known[rows]
+        if ok.all():
+            continue
+        if ok.sum() >= 2:
+            mapped = _rigid_map(shape[ok], P[rows[ok]], shape[~ok])
+        else:
+            anchor = P[rows[ok]][0] - shape[ok][0] if ok.any() else \
+                (P[known].mean(axis=0) if known.any() else np.zeros(3)) - shape.mean(axis=0)
+            mapped = shape[~ok] + anchor
+        P[rows[~ok]] = mapped
+        known[rows] = True
+    return P
+
+
 def _rigid_map(ref, cur, points):
     """Map `points` (k, 3) by the rigid motion that best takes `ref` to `cur` (Kabsch)."""
     R, t = kabsch(ref, cur)

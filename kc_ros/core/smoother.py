@@ -150,6 +150,21 @@ class NewmarkSmoother:
         self.v = np.zeros(self.n)
         self.a = np.zeros(self.n)
         self.samples = 0
+        self._count = np.zeros(self.n, int)   # samples per coordinate since its (re)start
+
+    def restart(self, mask):
+        """
+        Start the coordinates in `mask` again at their next sample (the others go on).
+
+        For a coordinate whose state is no longer its own (a marker that reappears after
+        the model could not place it): it starts as the first sample of a stream.
+        """
+        self._count[np.asarray(mask, bool)] = 0
+
+    def healthy(self, bound):
+        """Whether the whole state is finite, with positions within +-bound."""
+        state = np.concatenate((self.q, self.v, self.a))
+        return bool(np.isfinite(state).all() and (np.abs(self.q) <= bound).all())
 
     def set_cutoff(self, cutoff_hz, damping):
         """Derive (gamma, beta) from this cut-off and damping ratio from the next step on."""
@@ -184,20 +199,27 @@ class NewmarkSmoother:
 
         """
         q = np.asarray(q, float)
-        if self.samples == 0:
-            self.v[:] = 0.0
-            self.a[:] = 0.0
-        elif self.samples == 1:
-            self.v[:] = (q - self.q) / h
-            self.a[:] = 0.0
-        else:
+        count = self._count
+        lowest = count.min(initial=2)
+        if lowest >= 2 or count.max(initial=0) >= 2:
             gamma, beta = self.parameters(h)
             a_new = ((q - self.q) / (beta * h * h) - self.v / (beta * h)
                      - (0.5 / beta - 1.0) * self.a)                          # eq. (5)
-            self.v += h * ((1.0 - gamma) * self.a + gamma * a_new)          # eq. (6)
-            self.a = a_new
+            v_new = self.v + h * ((1.0 - gamma) * self.a + gamma * a_new)   # eq. (6)
+        if lowest >= 2:
+            self.v, self.a = v_new, a_new
+        else:
+            # Coordinates (re)started: v = a = 0 at their first sample, a difference at
+            # the second, the recursion from the third.
+            first, second = count == 0, count == 1
+            diff = (q - self.q) / h if second.any() else 0.0
+            if count.max(initial=0) < 2:
+                v_new, a_new = self.v, self.a
+            self.v = np.where(first, 0.0, np.where(second, diff, v_new))
+            self.a = np.where(first | second, 0.0, a_new)
         self.q = q.copy()
         self.samples += 1
+        np.minimum(count + 1, 2, out=count)
         return self.v, self.a
 
     def set_state(self, mask, q, v, a):

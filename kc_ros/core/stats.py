@@ -110,3 +110,18 @@ def tuning_report(pipeline):
         if pipeline.lag != 0:
             out['ekf.smoothing_fallbacks'] = str(pipeline.smoothing_fallbacks)
     return out
+
+
+def recovery_report(pipeline):
+    """
+    Key-values of what the pipeline did to keep the stream sound, for /diagnostics.
+
+    ``resets``: frames whose estimator state was unusable (not finite, absurd) and was
+    restarted; ``markers.implausible``: marker samples treated as missing because no
+    model could place them there; ``warm_starts.replaced``: warm starts replaced by the
+    markers' first guess (the last frame had not converged, or was far from the markers).
+
+    """
+    return {'resets': str(pipeline.resets),
+            'markers.implausible': str(pipeline.implausible_markers),
+            'warm_starts.replaced': str(pipeline.warm_starts_replaced)}

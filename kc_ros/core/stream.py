@@ -14,7 +14,7 @@ import math
 import time
 
 from kc_ros.core.errors import FrameError
-from kc_ros.core.stats import frame_reason, FrameStats, tuning_report
+from kc_ros.core.stats import frame_reason, FrameStats, recovery_report, tuning_report
 
 Output = namedtuple('Output', 'estimate ms diagnostics')
 Output.__doc__ = """
@@ -197,12 +197,13 @@ class Stream:
 
     # -- /diagnostics -----------------------------------------------------------------
     def diagnostics(self):
-        """The /diagnostics key-values now: statistics, model, method, lag and 'auto' values."""
+        """The /diagnostics key-values now: statistics, model, method, lag, 'auto', recovery."""
         pipe = self.pipeline
         self._since = 0
         stats = self.stats.report(pipe.params['diagnostics_period'])
         stats.update(model=pipe.model.name, method=pipe.params['method'])
         stats.update(tuning_report(pipe))
+        stats.update(recovery_report(pipe))
         return stats
 
     # -- inside -----------------------------------------------------------------------

@@ -325,8 +325,20 @@ def stamp_to_ns(stamp):
 
 
 def stamp_to_sec(stamp):
-    """Seconds (float) of a ``builtin_interfaces/Time``."""
-    return int(stamp.sec) + int(stamp.nanosec) / NS_PER_S
+    """
+    Seconds (float) of a ``builtin_interfaces/Time``: the float nearest its exact time.
+
+    The one conversion of the node and the bag tool (`sec_from_ns` of its nanoseconds).
+    ``sec + nanosec / 1e9`` and ``ns * 1e-9`` round twice and may be an ulp off it; the
+    pipeline rounds its steps to the nanosecond (`kc_ros.core.frames.time_step`), so that
+    such a difference changes no result.
+    """
+    return sec_from_ns(stamp_to_ns(stamp))
+
+
+def sec_from_ns(ns):
+    """Seconds (float) of integer nanoseconds, correctly rounded (exact integer division)."""
+    return int(ns) / NS_PER_S
 
 
 def stamp_from_ns(ns):

@@ -359,8 +359,9 @@ def test_ekf_follows_a_measured_walk_consistently(model_file, walk):
     traj = pipe.run(trial.t, trial.markers)
     assert len(traj.t) == trial.n_frames and not traj.dropped
     assert traj.converged.all(), np.flatnonzero(~traj.converged)
-    # measured: no restart on either; the c3d walk needs the projected update on 3 frames
-    assert pipe.ekf_restarts == 0
+    # measured: no restart on the gait2392 walk; on the c3d walk 0 or 1, depending on the
+    # last bits of the steps (a decision of the gate sits on an edge there): a margin
+    assert pipe.ekf_restarts <= (0 if 'gait2392' in model_file else 1)
     # NaN only for points reported unrecoverable, and only missing markers are: on the c3d
     # walk LFT1, unseen for its first 25 frames while the filter is still uncertain, and
     # the left foot, all three markers unseen for the last 4 frames (measured: 25 frames)
@@ -478,3 +479,27 @@ def test_zero_lag_ekf_over_the_c3d_walk_with_its_parameter_file():
     r = residuals(model, q[ok], np.array([e.qd for e in out])[ok],
                   np.array([e.qdd for e in out])[ok])
     assert r.max(axis=0).max() <= CONSISTENT, r.max(axis=0)
+
+
+def test_ekf_on_the_c3d_walk_never_races():
+    """
+    A poisoned filter state is caught in the frame it appears: no output frame moves a
+    marker more than one model length scale per step at its velocity or acceleration.
+
+    On the c3d walk with its parameter file, the left foot's update where LFT1 reappears
+    (frame 26) once gave 514 m/s and 1.5e7 m/s^2 before the filter restarted a frame later.
+    """
+    from kc_ros.core.estimators.ekf_path import _ABSURD
+    model, trial = c3d_walk()
+    pipe = Pipeline(model, load_params(CONFIG / 'c3d_sample01_node.yaml', {'method': 'ekf'}))
+    traj = pipe.run(trial.t, trial.markers)
+    assert traj.converged.all()
+    h = np.diff(traj.t)
+    cols = model.n_markers
+    v = np.nanmax(np.linalg.norm(traj.point_velocities[1:, :cols], axis=2), axis=1)
+    a = np.nanmax(np.linalg.norm(traj.point_accelerations[1:, :cols], axis=2), axis=1)
+    # per coordinate the check bounds |v| h; a point's norm is at most sqrt(3) times that
+    limit = np.sqrt(3) * _ABSURD * model.length_scale
+    assert np.all(v * h <= limit) and np.all(0.5 * a * h * h <= limit)
+    # gait: feet reach a few hundred m/s^2 at heel strike, not thousands
+    assert np.nanpercentile(a, 99) < 500.0

@@ -23,7 +23,8 @@ FLAT = {'model': 'fourbar.yaml', 'method': 'kc', 'smoother.gamma': 2.0, 'smoothe
         'projection.max_iterations': 30, 'outliers.threshold': 0.02, 'outliers.iterations': 2,
         'calibration.frames': 10, 'qos_depth': 5, 'diagnostics_period': 2.0,
         'smoother.lag_frames': 0, 'kalman.measurement_noise': 'auto',
-        'kalman.process_noise': 'auto', 'tuning.frames': 100}
+        'kalman.process_noise': 'auto', 'tuning.frames': 100,
+        'input.max_distance': 0.0}
 
 
 def write(tmp_path, data, name='kc_node.yaml'):

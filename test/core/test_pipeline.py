@@ -151,7 +151,7 @@ def test_reset_gives_identical_results(fourbar):
 
 def test_uneven_time_steps(fourbar):
     rng = np.random.default_rng(21)
-    t = np.cumsum(rng.uniform(0.005, 0.015, 200))
+    t = np.round(np.cumsum(rng.uniform(0.005, 0.015, 200)), 9)   # stamps: ns resolution
     truth = fourbar_truth(t)
     p = params(CRITICAL)
     traj = Pipeline(fourbar, p).run(t, planar(truth.markers))

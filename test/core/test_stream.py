@@ -13,7 +13,7 @@ import pytest
 
 from kc_ros import FrameError, load_model, load_params, Pipeline
 from kc_ros.core.params import config_path
-from kc_ros.core.stats import FrameStats, tuning_report
+from kc_ros.core.stats import FrameStats, recovery_report, tuning_report
 from kc_ros.core.stream import Stream
 from kc_ros.studies.benchmark import make_fourbar_trial
 
@@ -203,7 +203,8 @@ def test_diagnostics_keys_and_values(fourbar, trial):
     for k in range(5):
         stream.push(t[k], m[k], tag=k)
     values = stream.diagnostics()
-    want = list(FrameStats().report(1.0)) + ['model', 'method'] + list(tuning_report(pipe))
+    want = (list(FrameStats().report(1.0)) + ['model', 'method'] + list(tuning_report(pipe))
+            + list(recovery_report(pipe)))
     assert list(values) == want
     assert values['model'] == 'fourbar' and values['method'] == 'kcp'
     assert values['frames_received'] == 5 and values['frames_published'] == 0
@@ -237,3 +238,16 @@ def test_flush_closes_with_diagnostics_when_estimates_came_out_since(fourbar, tr
         assert (closing is not None) == closes
         if closes:
             assert closing['frames_published'] == n
+
+
+def test_diagnostics_report_what_kept_the_stream_sound(fourbar, trial):
+    t, m = trial
+    m = m.copy()
+    m[40, 0] = 1e300                     # a finite absurd sample: treated as missing
+    stream = Stream(Pipeline(fourbar, params()))
+    outputs, drops = run(stream, t, m)
+    assert not drops and len(outputs) == len(t)
+    assert all(np.isfinite(o.estimate.qd).all() for o in outputs[41:])
+    diag = stream.diagnostics()
+    assert int(diag['markers.implausible']) >= 1
+    assert {'resets', 'warm_starts.replaced'} <= set(diag)

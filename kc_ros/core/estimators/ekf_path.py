@@ -18,11 +18,16 @@ from kc_ros.core.ekf import ModelEKF
 from kc_ros.core.estimates import build_estimate
 from kc_ros.core.estimators.base import LaggedEstimator
 from kc_ros.core.estimators.projection import outlier_factors
+from kc_ros.core.frames import time_step
 
 # Innovation gate of the EKF without an outlier threshold (see EkfPath._gate), in
 # standard deviations: a marker is down-weighted beyond it and skipped beyond three times.
 _EKF_GATE = 6.0
 _LOST = 'lost'     # what _gate returns when most markers fail it
+
+# A filtered frame that moves a marker this many model length scales in one step is a
+# poisoned state (`EkfPath._absurd`).
+_ABSURD = 1.0
 
 
 class EkfPath(LaggedEstimator):
@@ -110,14 +115,17 @@ class EkfPath(LaggedEstimator):
             down = self._inconsistent_markers(frame)
             if down is not None:
                 factors = factors * down
-            proj = ekf.step(frame.h, frame.X, factors, tag=frame)
+            try:
+                proj = ekf.step(frame.h, frame.X, factors, tag=frame)
+            except np.linalg.LinAlgError:    # a covariance gone bad: the state is lost
+                return self._restart_lost(frame)
             weights = frame.weights
             cut = np.where(given > 0, ekf.factors / np.where(given > 0, given, 1.0), 1.0)
             if (cut < 1.0).any():
                 weights = cut if weights is None else weights * cut
-            if not proj.converged:
-                # Lost (no consistent configuration near the update): start again from
-                # this frame's markers, as after a gap.
+            if not proj.converged or self._absurd(frame, proj):
+                # Lost (no consistent configuration near the update, or a poisoned state):
+                # start again from this frame's markers, as after a gap.
                 return self._restart_lost(frame)
             q, qd, qdd = proj.q, proj.qd, proj.qdd
             unknown = self._unknown(ekf.factors > 0)
@@ -129,6 +137,22 @@ class EkfPath(LaggedEstimator):
             return [build_estimate(self.model, frame, q, qd, qdd, proj, weights, unknown)]
         got = ekf.lag.smooth(self.lag) if self.lag is not None else None
         return [] if got is None else [self._smoothed_estimate(got[0], *got[1])]
+
+    def _absurd(self, frame, proj):
+        """
+        Whether a filtered frame is a poisoned state: not finite, or racing.
+
+        Racing: a marker's move in one step at the frame's velocity or acceleration
+        (|v| h, |a| h^2 / 2) passes `_ABSURD` model length scales; a body moves a few
+        centimetres a frame, a poisoned update metres.
+
+        """
+        if not all(np.isfinite(x).all() for x in (proj.q, proj.qd, proj.qdd)):
+            return True
+        cols, h = self._marker_cols, frame.h
+        move = max(np.abs(proj.qd[:cols]).max(initial=0.0) * h,
+                   0.5 * np.abs(proj.qdd[:cols]).max(initial=0.0) * h * h)
+        return move > _ABSURD * self.model.length_scale
 
     def _restart_lost(self, frame):
         """Start the EKF again at this frame, from its markers alone (the state is lost)."""
@@ -167,7 +191,7 @@ class EkfPath(LaggedEstimator):
         good; ``outliers.threshold`` is applied after the update instead
         (`_inconsistent_markers`).
         """
-        h = frame.t - self.track.t
+        h = time_step(frame.t, self.track.t)   # as the frames' steps: no last-bit flips
         ekf = self.ekf
         pred = ekf.prediction(h)[:self._marker_cols].reshape(frame.X.shape)
         sd = ekf.predicted_marker_sd(h)

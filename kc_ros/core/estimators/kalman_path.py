@@ -5,12 +5,19 @@ raw with ``smoother.lag_frames`` > 0, or zero-lag).
 Every raw generalized coordinate is filtered on its own (`kc_ros.core.kalman`); the
 estimate of frame n - lag given the frames up to n (a fixed-lag RTS pass), or of every
 frame given the whole trial, is projected onto the constraint manifolds.
+
+A coordinate starts its filter again when it is measured after the filter has not seen
+it (since the start, or for longer than ``smoother.max_gap``): it was predicted from a
+guess or from a past long gone, and a filter that believes either pulls the measurement
+towards it for the filter's memory. A filter state that is not finite or is beyond the
+plausible range restarts the filter at that frame (counted as ``resets``).
 """
 
 import numpy as np
 
 from kc_ros.core.estimates import build_estimate
 from kc_ros.core.estimators.base import LaggedEstimator
+from kc_ros.core.frames import ABSOLUTE_BOUND
 from kc_ros.core.kalman import CoordinateKalman
 
 
@@ -30,21 +37,28 @@ class KalmanPath(LaggedEstimator):
 
     """
 
-    def __init__(self, model, lag, noise, track, projection):
+    def __init__(self, model, lag, noise, track, projection, max_gap=0.2):
         self.model = model
         self.lag = lag
         self.noise = noise
         self.track = track
         self.projection = projection
+        self.max_gap = max_gap
+        self.resets = 0
         self.reset()
+
+    def report(self):
+        """``resets``: frames at which the filter state was unusable and restarted."""
+        return {'resets': self.resets}
 
     def reset(self):
         """A fresh filter; its noise is scaled again on the next frame."""
         sd, jerk = self.noise
         keep = None if self.lag is None else self.lag + 1
         self.kalman = CoordinateKalman(self.model.n_coords, jerk ** 2, sd, keep=keep)
-        self._scaled = False
+        self._scaled = None         # angles whose noise is scaled (None: none yet)
         self._emitted = -1
+        self._seen_at = np.full(self.model.n_coords, -np.inf)   # last time measured
 
     def _lagged(self):
         return self.kalman.lag
@@ -52,33 +66,60 @@ class KalmanPath(LaggedEstimator):
     def advance(self, frame):
         """The estimate of the frame ``lag`` back once there is one (none offline)."""
         kal = self.kalman
-        if not self._scaled:
+        measured = frame.measured
+        if self._scaled is None or not self._scaled.all():
             self._scale(frame)
-        z = np.where(frame.measured, frame.q_star, np.nan)
+        z = np.where(measured, frame.q_star, np.nan)
         if frame.restart or kal.x is None:
-            start = self.track.warm_start(frame)
-            kal.start(np.where(frame.measured, frame.q_star, start), tag=frame)
+            self._start(frame)
         else:
-            kal.step(frame.h, z, tag=frame)
+            fresh = measured & (frame.t - self._seen_at > self.max_gap)
+            kal.step(frame.h, z, tag=frame, fresh=fresh if fresh.any() else None)
+            if not kal.healthy(ABSOLUTE_BOUND):
+                # This frame starts the filter again, as a stream starting here would.
+                if kal.lag is not None:
+                    kal.lag.pop()
+                self.resets += 1
+                self.track.forget()
+                self._start(frame)
+        self._seen_at[measured] = frame.t
         got = kal.lag.smooth(self.lag) if self.lag is not None else None
         return [] if got is None else [self._smoothed_estimate(*got)]
 
+    def _start(self, frame):
+        """(Re)start the filter at this frame: measurements, else the warm start."""
+        start = self.track.warm_start(frame)
+        self.kalman.start(np.where(frame.measured, frame.q_star, start), tag=frame)
+        self._seen_at[:] = -np.inf
+
     def _scale(self, frame):
-        """Angles get the marker noise divided by their vector's length (rad)."""
-        kal, cons = self.kalman, self.model.constraints
-        start = self.track.first_guess(frame)
-        sd = np.full(self.model.n_coords, np.sqrt(kal.r[0]))
-        q = np.full(self.model.n_coords, kal.q[0])
-        if self.model.n_angles:
-            angles = slice(self.model.n_points * self.model.dimension, self.model.n_coords)
-            P = cons.extended(np.nan_to_num(start))
-            ua, ub = cons.angle_points[:, 0], cons.angle_points[:, 1]
-            r = np.linalg.norm(P[ub] - P[ua], axis=1)
-            r = np.where(np.isfinite(r) & (r > 0), r, self.model.length_scale)
-            sd[angles] /= r
-            q[angles] /= r ** 2
-        kal.r, kal.q = sd ** 2, q
-        self._scaled = True
+        """
+        Angles get the marker noise divided by their vector's length (rad).
+
+        The length is taken from the first frame whose markers place the vector's points
+        (until then an angle has no measurement and keeps the marker noise).
+        """
+        model, kal, cons = self.model, self.kalman, self.model.constraints
+        if self._scaled is None:
+            n, sd0, q0 = model.n_coords, np.sqrt(kal.r[0]), kal.q[0]
+            kal.r, kal.q = np.full(n, sd0 ** 2), np.full(n, q0)
+            self._base = (sd0, q0)
+            self._scaled = np.zeros(model.n_angles, bool)
+        if not model.n_angles:
+            return
+        start, placed = self.track.first_guess_placed(frame)
+        n_pc = model.n_points * model.dimension
+        P = cons.extended(np.nan_to_num(start))
+        ok = np.ones(len(P), bool)
+        ok[:model.n_points] = placed[:n_pc].reshape(-1, model.dimension).all(axis=1)
+        ua, ub = cons.angle_points[:, 0], cons.angle_points[:, 1]
+        r = np.linalg.norm(P[ub] - P[ua], axis=1)
+        new = ~self._scaled & ok[ua] & ok[ub]
+        r = np.where(np.isfinite(r) & (r > 0), r, model.length_scale)
+        sd0, q0 = self._base
+        kal.r[n_pc:] = np.where(new, (sd0 / r) ** 2, kal.r[n_pc:])
+        kal.q[n_pc:] = np.where(new, q0 / r ** 2, kal.q[n_pc:])
+        self._scaled |= new
 
     def _smoothed_estimate(self, x, frame, ind=None):
         """Project a smoothed state of a held frame; the stream's output state moves on."""
@@ -93,5 +134,5 @@ class KalmanPath(LaggedEstimator):
             self.track.store(frame.t, np.where(measured, q, q_in),
                              np.where(measured, qd, 0.0), np.where(measured, qdd, 0.0))
         else:
-            self.track.store(frame.t, q, qd, qdd)
+            self.track.store(frame.t, q, qd, qdd, proj.converged, proj.free)
         return build_estimate(self.model, frame, q, qd, qdd, proj, weights)

@@ -7,6 +7,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from kc_ros.core.frames import ABSOLUTE_BOUND
+from kc_ros.core.projector import Projection
+
 
 def outlier_factors(r, c, seen):
     """
@@ -53,17 +56,25 @@ class FrameProjection:
         ``measured`` loses the markers rejected in this frame (changed in place).
         """
         w, weights = frame.w, frame.weights
-        proj = self.projector.project(q_in if self.projector.method != 'raw' else
-                                      np.where(measured, q_in, np.nan),
-                                      v.copy(), a.copy(), w, q_start=q_in)
-        if self.threshold > 0 and self.projector.method != 'raw' \
-                and np.isfinite(proj.q).all():
-            proj, down = self.reweight(proj, frame.X, frame.seen, q_in, v, a, w)
-            if down is not None:
-                measured[:self._marker_cols] &= np.repeat(down >= 1.0, self.model.dimension)
-                weights = down if weights is None else weights * down
+        try:
+            proj = self.projector.project(q_in if self.projector.method != 'raw' else
+                                          np.where(measured, q_in, np.nan),
+                                          v.copy(), a.copy(), w, q_start=q_in)
+            if self.threshold > 0 and self.projector.method != 'raw' \
+                    and np.isfinite(proj.q).all():
+                proj, down = self.reweight(proj, frame.X, frame.seen, q_in, v, a, w)
+                if down is not None:
+                    measured[:self._marker_cols] &= np.repeat(down >= 1.0,
+                                                              self.model.dimension)
+                    weights = down if weights is None else weights * down
+        except (np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError, ValueError):
+            # A degenerate start (e.g. the least squares of kc on values out of range).
+            n = self.model.n_coords
+            proj = Projection(np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan),
+                              np.zeros(0), np.nan, np.nan, np.nan, 0, False, ~measured)
         q, qd, qdd = proj.q, proj.qd, proj.qdd
-        if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(qdd).all()):
+        if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(qdd).all()
+                and (np.abs(q) <= ABSOLUTE_BOUND).all()):
             # The projection broke down (e.g. a start far from any assembly): report it
             # and carry the unprojected frame, so that the next frame starts sanely.
             q, qd, qdd = q_in.copy(), v.copy(), a.copy()
