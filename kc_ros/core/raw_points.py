@@ -75,17 +75,14 @@ def fill_from_shapes(model, P, average=False):
         P itself.
 
     """
-    index = {n: i for i, n in enumerate(model.point_names)}
     known = np.isfinite(P).all(axis=1)
+    bodies = _body_rows(model)
     for _ in range(max(1, len(model.shapes))):
         votes = {}
-        for bname, shape in model.shapes.items():
-            members = model.bodies[bname]
-            cols = [k for k, n in enumerate(members) if n in index]
-            rows = np.array([index[members[k]] for k in cols], int)
+        for shape, rows in bodies:
             ok = known[rows]
             if ok.sum() >= 3 and not ok.all():
-                mapped = _rigid_map(shape[cols][ok], P[rows[ok]], shape[cols][~ok])
+                mapped = _rigid_map(shape[ok], P[rows[ok]], shape[~ok])
                 for r, x in zip(rows[~ok], mapped):
                     votes.setdefault(int(r), []).append(x)
         if not votes:
@@ -114,13 +111,8 @@ def assemble_unseen(model, P):
         P itself.
 
     """
-    index = {n: i for i, n in enumerate(model.point_names)}
     known = np.isfinite(P).all(axis=1)
-    todo = []
-    for bname, shape in model.shapes.items():
-        members = model.bodies[bname]
-        cols = [k for k, n in enumerate(members) if n in index]
-        todo.append((shape[cols], np.array([index[members[k]] for k in cols], int)))
+    todo = _body_rows(model)
     while todo:
         counts = [int(known[rows].sum()) for _, rows in todo]
         best = int(np.argmax(counts))
@@ -137,6 +129,17 @@ def assemble_unseen(model, P):
         P[rows[~ok]] = mapped
         known[rows] = True
     return P
+
+
+def _body_rows(model):
+    """Per calibrated body: its shape (rows of its points in the model) and those rows."""
+    index = {n: i for i, n in enumerate(model.point_names)}
+    out = []
+    for bname, shape in model.shapes.items():
+        members = model.bodies[bname]
+        cols = [k for k, n in enumerate(members) if n in index]
+        out.append((shape[cols], np.array([index[members[k]] for k in cols], int)))
+    return out
 
 
 def _rigid_map(ref, cur, points):
