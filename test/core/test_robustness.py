@@ -164,6 +164,8 @@ def test_the_absurd_range_and_the_distance_from_the_last_estimate(fourbar, chain
     assert np.isnan(out[7]).all() and np.isfinite(np.delete(out, 7, axis=0)).all()
 
 
+# the test poisons the state itself: NumPy's warning on the poisoned step is the point
+@pytest.mark.filterwarnings('ignore:invalid value encountered:RuntimeWarning')
 def test_a_poisoned_newmark_state_restarts_the_stream(fourbar):
     truth, markers = make_fourbar_trial('gaussian', seed=2)
     M, k = planar(markers), 40
