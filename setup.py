@@ -29,7 +29,7 @@ setup(
         'ros-jazzy-common-interfaces',
     ],
     extras_require={
-        'test': ['pytest>=7', 'mcap-ros2-support>=0.5', 'flake8>=6'],
+        'test': ['pytest>=7', 'mcap-ros2-support>=0.5', 'flake8>=6', 'hypothesis>=6'],
     },
     zip_safe=True,
     maintainer='kc_ros maintainers',

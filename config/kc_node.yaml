@@ -38,6 +38,9 @@ kc_node:
                                 # in that frame (so always is one beyond 1e6 m, or farther from
                                 # most other markers than the model allows by 10 model lengths);
                                 # 0 = 1e4 times the model length (its longest distance)
+      max_stamp_jump: 1.0       # s; a frame stamped further ahead of the last one is dropped
+                                # (stamp_jump) without moving the clock, in [0.001, 86400]
+      stamp_jump_frames: 10     # this many stamp_jump frames in a row restart the stream there
     outliers:
       threshold: 0.0            # m; > 0: a marker farther than this from the consistent model is
                                 # down-weighted (weight (threshold / distance)^2, 0 beyond 3

@@ -189,6 +189,11 @@ TABLE = (
           'is treated as missing in that frame, and so always is one beyond 1e6 m or farther '
           'from most other markers than the model allows by 10 model lengths (its longest '
           'distance); 0 = 1e4 model lengths', unit='m', low=0.0, hint='0 = 1e4 model lengths'),
+    Param('input.max_stamp_jump', _F, 1.0, 'a frame stamped more than this after the last '
+          'accepted one is dropped (reason stamp_jump) without moving the clock', unit='s',
+          low=1.0e-3, high=86400.0),
+    Param('input.stamp_jump_frames', int, 10, 'this many stamp_jump frames in a row restart '
+          'the stream at the new time (counted in resets)', unit='frames', low=1, high=100000),
     Param('outliers.threshold', _F, 0.0, '> 0: a marker farther than this from the consistent '
           'model is down-weighted (weight (threshold / distance)^2, 0 beyond 3 thresholds) and '
           'the frame projected again; 0 = off', unit='m', low=0.0, hint='0 = off'),

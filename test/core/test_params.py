@@ -24,7 +24,7 @@ FLAT = {'model': 'fourbar.yaml', 'method': 'kc', 'smoother.gamma': 2.0, 'smoothe
         'calibration.frames': 10, 'qos_depth': 5, 'diagnostics_period': 2.0,
         'smoother.lag_frames': 0, 'kalman.measurement_noise': 'auto',
         'kalman.process_noise': 'auto', 'tuning.frames': 100,
-        'input.max_distance': 0.0}
+        'input.max_distance': 0.0, 'input.max_stamp_jump': 1.0, 'input.stamp_jump_frames': 10}
 
 
 def write(tmp_path, data, name='kc_node.yaml'):
