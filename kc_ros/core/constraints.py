@@ -95,6 +95,15 @@ class Constraints:
                           self._base - 1 - self.angle_points, self.angle_points)
         return Constraints(self.dimension, self.n_points, fixed, self.pairs, lengths, angles)
 
+    def subset(self, keep):
+        """Return a copy with only the distance constraints ``keep`` (bool, n_dist)."""
+        keep = np.asarray(keep, bool)
+        fixed = self._const[:self._base - self.n_points]
+        angles = np.where(self.angle_points >= self._base,
+                          self._base - 1 - self.angle_points, self.angle_points)
+        return Constraints(self.dimension, self.n_points, fixed, self.pairs[keep],
+                           self.lengths[keep], angles)
+
     @property
     def constant_points(self):
         """

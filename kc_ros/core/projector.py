@@ -34,7 +34,8 @@ iterate), which keeps the system solvable where the constraints do not
 determine the coordinate; such a coordinate is reported as unrecoverable.
 """
 
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -110,6 +111,10 @@ class Projector:
         self.dq_tol = tolerance * scale
         self.phi_tol = tolerance * scale * scale
         self._free_cache = {}
+        self._sub_cache = {}
+        index = {name: i for i, name in enumerate(model.point_names)}
+        self._body_point_rows = [np.array([index[p] for p in pts if p in index], int)
+                                 for pts in getattr(model, 'bodies', {}).values()]
         self._drivers = model.driver_index
         not_driver = np.ones(model.n_coords, bool)
         not_driver[self._drivers] = False
@@ -159,7 +164,87 @@ class Projector:
             return self._kc(q_star, qd_star, qdd_star, weights, q_start)
         if self.method == 'raw':
             return self._raw(q_star, qd_star, qdd_star)
-        return self._kcp(q_star, qd_star, qdd_star, weights, q_start, multipliers)
+        proj = self._kcp(q_star, qd_star, qdd_star, weights, q_start, multipliers)
+        if not proj.converged:
+            proj = self._kcp_determined(proj, q_star, qd_star, qdd_star, weights, q_start)
+        return proj
+
+    def _kcp_determined(self, proj, q_star, qd_star, qdd_star, weights, q_start):
+        """
+        A frame that did not converge, projected again without its undetermined points.
+
+        Where bodies are seen by too few markers (a subject entering the volume), the
+        points the markers leave undetermined (free at the start, as `_free` finds them:
+        their outputs are NaN anyway) still carry their distance constraints, and the
+        projection, dragging their garbage start along directions of tiny damping, can
+        wander or break down. Here the distances that touch such a point are left out:
+        the determined part is projected alone (the undetermined points stay put, free)
+        and converges as a frame that sees only it would. Kept when it converges.
+        """
+        w = np.asarray(weights, float)
+        q0 = np.asarray(q_star if q_start is None else q_start, float)
+        zero = w <= 0.0
+        if not zero.any() or not np.isfinite(q0).all():
+            return proj
+        free = self._free(self.cons.evaluate(q0)[1], zero)
+        dim, n_pts = self.cons.dimension, self.cons.n_points
+        free_pts = free[:n_pts * dim].reshape(n_pts, dim).any(axis=1)
+        free_pts |= self._weakly_held(zero[:n_pts * dim].reshape(n_pts, dim).any(axis=1))
+        touches = np.zeros(self.cons.n_dist, bool)
+        for c in (0, 1):
+            idx = self.cons.pairs[:, c]
+            inner = idx < n_pts
+            touches[inner] |= free_pts[idx[inner]]
+        if not touches.any():
+            return proj
+        sub = self._sub_projector(~touches)
+        again = sub._kcp(q_star, qd_star, qdd_star, w, q0, None)
+        if not again.converged:
+            return proj
+        lam = np.zeros(self.cons.n_constraints)
+        keep = np.concatenate((~touches, np.ones(self.cons.n_angles, bool)))
+        lam[keep] = again.multipliers
+        return replace(again, multipliers=lam, free=again.free | free)
+
+    def _weakly_held(self, unmeasured):
+        """
+        Points of bodies that the frame's markers do not hold by themselves.
+
+        A body holds its points when it has ``dimension`` known points (3 in 3D), a
+        known point being a measured one or one of a body that holds its points (a joint
+        centre of a held neighbour). Bodies without that may still be determined
+        together (two two-marker bodies sharing a joint centre: the circles of the centre
+        cross), but only barely, which is where the projection fails to converge.
+        """
+        known = ~unmeasured
+        held = np.zeros_like(known)
+        changed = True
+        while changed:
+            changed = False
+            for rows in self._body_point_rows:
+                if not held[rows].all() and known[rows].sum() >= self.cons.dimension:
+                    known[rows] = held[rows] = True
+                    changed = True
+        in_body = np.zeros_like(known)
+        for rows in self._body_point_rows:
+            in_body[rows] = True
+        return in_body & ~known
+
+    def _sub_projector(self, keep):
+        """This projector on the distance constraints ``keep`` only (cached)."""
+        key = keep.tobytes()
+        sub = self._sub_cache.get(key)
+        if sub is None:
+            cons = self.cons
+            sub = copy.copy(self)
+            sub.cons = cons.subset(keep)
+            sub._free_cache, sub._sub_cache = {}, {}
+            sub._kargs = (cons.dimension, cons.n_points, np.array(sub.cons.pairs),
+                          np.array(sub.cons.squared_lengths), np.array(cons.angle_points),
+                          np.array(cons.constant_points))
+            if len(self._sub_cache) < 64:
+                self._sub_cache[key] = sub
+        return sub
 
     # -- KCP ----------------------------------------------------------------------------
     def _kcp(self, q_star, qd_star, qdd_star, weights, q_start, lam):

@@ -79,3 +79,34 @@ def test_one_second_of_walking_is_consistent(models):
     markers = (a < model.n_markers) & (b < model.n_markers)
     d_raw = np.linalg.norm(raw[:, a[markers]] - raw[:, b[markers]], axis=2)
     assert np.abs(d_raw - model.lengths[bodies][markers]).max() > 1e-3
+
+
+@needs_trial
+def test_entering_the_volume_every_frame_converges(models):
+    """
+    The subject walks in (one marker per body at first): every frame converges, and a
+    body that sees three of its markers has finite points whatever the others see.
+    """
+    _, model = models
+    params = load_params(config_path('walking5_node.yaml'))
+    trial = read_mocap(TRIAL).select(model.marker_names)
+    seen = np.isfinite(trial.markers).all(axis=2)
+    first_full = int(np.flatnonzero(seen.all(axis=1))[0])
+    window = slice(max(0, first_full - 120), first_full + 10)
+    assert seen[window].all(axis=1).mean() < 0.5        # mostly partial frames
+    pipe = Pipeline(model, params)
+    estimates = []
+    for t, frame in zip(trial.t[window], trial.markers[window]):
+        estimates += pipe.push(t, frame)
+    estimates += pipe.flush()
+    assert len(estimates) > 100
+    assert all(e.converged for e in estimates)
+    index = {name: i for i, name in enumerate(model.point_names)}
+    times = {round(float(t), 6): k for k, t in enumerate(trial.t)}
+    for e in estimates:
+        k = times[round(e.t, 6)]
+        for body, names in model.bodies.items():
+            markers = [index[n] for n in names if n in model.marker_names]
+            if seen[k, markers].sum() >= 3:
+                rows = [index[n] for n in names]
+                assert np.isfinite(e.points[rows]).all(), f'{body} at frame {k}'
