@@ -39,6 +39,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from kc_ros.core.held import body_point_rows, weakly_held
+
 METHODS = ('kcp', 'kc', 'raw')
 _EPS_WEIGHT = 1e-3     # damping of weight-0 coordinates (in the matrix only: no bias)
 _NULL_TOL = 1e-8       # relative singular value below which a direction is free
@@ -112,9 +114,7 @@ class Projector:
         self.phi_tol = tolerance * scale * scale
         self._free_cache = {}
         self._sub_cache = {}
-        index = {name: i for i, name in enumerate(model.point_names)}
-        self._body_point_rows = [np.array([index[p] for p in pts if p in index], int)
-                                 for pts in getattr(model, 'bodies', {}).values()]
+        self._body_point_rows = body_point_rows(model)
         self._drivers = model.driver_index
         not_driver = np.ones(model.n_coords, bool)
         not_driver[self._drivers] = False
@@ -189,7 +189,8 @@ class Projector:
         free = self._free(self.cons.evaluate(q0)[1], zero)
         dim, n_pts = self.cons.dimension, self.cons.n_points
         free_pts = free[:n_pts * dim].reshape(n_pts, dim).any(axis=1)
-        free_pts |= self._weakly_held(zero[:n_pts * dim].reshape(n_pts, dim).any(axis=1))
+        free_pts |= weakly_held(self._body_point_rows,
+                                zero[:n_pts * dim].reshape(n_pts, dim).any(axis=1), dim)
         touches = np.zeros(self.cons.n_dist, bool)
         for c in (0, 1):
             idx = self.cons.pairs[:, c]
@@ -205,30 +206,6 @@ class Projector:
         keep = np.concatenate((~touches, np.ones(self.cons.n_angles, bool)))
         lam[keep] = again.multipliers
         return replace(again, multipliers=lam, free=again.free | free)
-
-    def _weakly_held(self, unmeasured):
-        """
-        Points of bodies that the frame's markers do not hold by themselves.
-
-        A body holds its points when it has ``dimension`` known points (3 in 3D), a
-        known point being a measured one or one of a body that holds its points (a joint
-        centre of a held neighbour). Bodies without that may still be determined
-        together (two two-marker bodies sharing a joint centre: the circles of the centre
-        cross), but only barely, which is where the projection fails to converge.
-        """
-        known = ~unmeasured
-        held = np.zeros_like(known)
-        changed = True
-        while changed:
-            changed = False
-            for rows in self._body_point_rows:
-                if not held[rows].all() and known[rows].sum() >= self.cons.dimension:
-                    known[rows] = held[rows] = True
-                    changed = True
-        in_body = np.zeros_like(known)
-        for rows in self._body_point_rows:
-            in_body[rows] = True
-        return in_body & ~known
 
     def _sub_projector(self, keep):
         """This projector on the distance constraints ``keep`` only (cached)."""
