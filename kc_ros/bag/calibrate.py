@@ -12,6 +12,7 @@ only when fewer than ``--min-frames`` frames see it. ``--start`` / ``--end`` cho
 the frames (`kc_ros.io.mocap_trial.FrameWindow`), ``--frames N`` the first N of them.
 """
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -173,7 +174,7 @@ def run(args):
     from kc_ros.core.model import load_model, save_model
     from kc_ros.core.params import resolve_config_path
     out = Path(args.output)
-    if out.exists() and not args.force:
+    if os.path.lexists(out) and not args.force:   # a symlink there too (it is replaced)
         raise KcError(f'{out}: exists; use --force to overwrite it')
     if args.min_frames is not None and args.min_frames < 1:
         raise KcError(f'--min-frames {args.min_frames}: must be a number of frames >= 1')

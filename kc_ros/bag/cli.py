@@ -4,14 +4,17 @@ kc_bag: offline tools for ROS 2 MCAP bags of kc_ros (DESIGN.md, Bag tool).
 Subcommands: one module of `kc_ros.bag` each (process, fourbar, score, info, import
 (`mocap_import`), calibrate, plot, replay, record); this one parses the command line.
 Errors of the input (a `KcError`) print one line to stderr and exit with status 2; an
-interrupt exits with 130; `process` exits with 1 if a frame failed with an internal
+interrupt (SIGINT, SIGTERM, SIGHUP) discards the output being written and exits with
+130, 143 or 129; `process` exits with 1 if a frame failed with an internal
 error (the output is written, as the node keeps running).
 """
 
 import argparse
 import importlib
+import signal
 import sys
 
+from kc_ros.core.atomic import interrupt_on_signals, Interrupted
 from kc_ros.core.errors import KcError
 from kc_ros.studies.benchmark import PATTERNS
 
@@ -20,7 +23,8 @@ WINDOW_HELP = ('{what}: seconds from the first frame of the trial (e.g. 1.5; in 
                '(0-based index of a frame of the input); frames from --start up to, not '
                'including, --end are {verb}')
 EPILOG = ('Exit status: 0 success, 1 process: internal error in some frame, 2 bad input '
-          '(message on stderr), 130 interrupted.')
+          '(message on stderr), 130 / 143 / 129 interrupted by SIGINT / SIGTERM / SIGHUP (the '
+          'output being written is discarded).')
 
 
 def _window(p, verb):
@@ -137,10 +141,15 @@ def main(argv=None):
     """
     Run kc_bag with ``argv`` (default ``sys.argv[1:]``); return the exit status.
 
+    SIGINT, SIGTERM and SIGHUP interrupt the verb (`kc_ros.core.atomic.interrupt_on_signals`):
+    the output being written is discarded (its temporary file removed, an existing
+    output left as it was) and the status is 128 + the signal's number.
+
     Returns
     -------
     int
-        0 on success, 2 on bad input or usage, 130 if interrupted.
+        0 on success, 2 on bad input or usage, 130 / 143 / 129 if interrupted by SIGINT /
+        SIGTERM / SIGHUP.
 
     """
     try:
@@ -148,13 +157,16 @@ def main(argv=None):
     except SystemExit as exc:   # --help (0) or a usage error (2, message printed)
         return exc.code if isinstance(exc.code, int) else 2
     try:
-        return _run(args)
+        with interrupt_on_signals():
+            return _run(args)
     except KcError as exc:
         print(f'kc_bag {args.command}: error: {exc}', file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f'kc_bag {args.command}: interrupted', file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        print(f'kc_bag {args.command}: interrupted ({signal.Signals(signum).name})',
+              file=sys.stderr)
+        return 128 + signum
 
 
 if __name__ == '__main__':

@@ -8,6 +8,7 @@ import numpy as np
 
 from kc_ros.bag.common import absolute_topic, as_model, INPUT_TOPIC
 from kc_ros.bag.score import trajectories
+from kc_ros.core.atomic import save_figure
 from kc_ros.core.errors import BagError, FrameError, ParamError
 from kc_ros.core.model import raw_coordinates  # noqa: F401 (plots' raw values; part of this API)
 from kc_ros.io.bagio import BagReader
@@ -183,7 +184,7 @@ def plot(path, coordinates, out_png, model=None, params=None, input_topic=INPUT_
     fig.tight_layout()
     out_png = Path(out_png)
     try:
-        fig.savefig(out_png, dpi=90)
+        save_figure(fig, out_png, dpi=90)
     except OSError as exc:
         raise BagError(f'{out_png}: cannot write: {exc.strerror or exc}') from exc
     finally:

@@ -2,8 +2,9 @@
 Read ROS 2 MCAP bags, streaming; a bag cut short is read up to its break.
 
 Messages are decoded from CDR with ``rclpy.serialization`` into the installed message
-classes (`kc_ros.io.bag_types.message_class`); the container is read with the ``mcap``
-package.
+classes of the allow-list (`kc_ros.io.bag_types.message_class`: a channel of another
+schema is refused with a ``BagError`` naming it, and nothing is imported for it); the
+container is read with the ``mcap`` package.
 """
 
 import os
@@ -18,7 +19,7 @@ from rclpy.serialization import deserialize_message
 import yaml
 
 from kc_ros.core.errors import BagError
-from kc_ros.io.bag_types import ChannelInfo, message_class, TopicInfo
+from kc_ros.io.bag_types import ChannelInfo, message_class, TopicInfo, TypeNotAllowed
 from kc_ros.io.qos import qos_profiles_from_metadata
 
 try:
@@ -184,6 +185,9 @@ class BagReader:
                                f'{channel.message_encoding!r}; use decode=False')
             try:
                 cls = self._classes[channel.id] = message_class(schema.name)
+            except TypeNotAllowed as exc:
+                raise BagError(f'{where}: schema refused: {exc}; not decoded (its bytes: '
+                               'decode=False)') from exc
             except (ImportError, ValueError) as exc:
                 raise BagError(f'{where}: type {schema.name} is not installed ({exc}); '
                                'use decode=False') from exc

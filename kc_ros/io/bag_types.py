@@ -3,7 +3,9 @@ ROS message types in a bag: type names, message classes and definitions, topic r
 
 A bag names each type ``pkg/msg/Type`` and stores, as its schema, the type's full
 ``ros2msg`` definition text, built from the installed ``.msg`` files as rosbag2 builds
-it. `TopicInfo` and `ChannelInfo` are what a bag tells of a topic and of a channel.
+it. Message classes are looked up in an allow-list (`MESSAGE_TYPES`): a type name read
+from a file or a graph never chooses which module is imported. `TopicInfo` and
+`ChannelInfo` are what a bag tells of a topic and of a channel.
 """
 
 import importlib
@@ -16,6 +18,28 @@ from typing import NamedTuple
 _FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
 _PRIMITIVES = frozenset('bool byte char float32 float64 int8 uint8 int16 uint16 int32 uint32 '
                         'int64 uint64 string wstring'.split())
+
+
+# The message types the tools read and write; `message_class` imports no other module.
+MESSAGE_TYPES = (
+    'sensor_msgs/msg/PointCloud2',            # markers in, consistent points out
+    'sensor_msgs/msg/PointField',
+    'sensor_msgs/msg/JointState',             # joint_states
+    'trajectory_msgs/msg/JointTrajectory',    # consistent/coordinates, truth/coordinates
+    'trajectory_msgs/msg/JointTrajectoryPoint',
+    'diagnostic_msgs/msg/DiagnosticArray',    # /diagnostics
+    'diagnostic_msgs/msg/DiagnosticStatus', 'diagnostic_msgs/msg/KeyValue',
+    'rosgraph_msgs/msg/Clock',
+    'std_msgs/msg/Header',
+    'std_msgs/msg/Float32MultiArray', 'std_msgs/msg/Float64MultiArray',
+    'std_msgs/msg/Int32MultiArray', 'std_msgs/msg/Int64MultiArray',
+    'std_msgs/msg/UInt8MultiArray', 'std_msgs/msg/UInt32MultiArray',
+    'visualization_msgs/msg/MarkerArray',
+    'geometry_msgs/msg/PoseArray',
+    'mocap4r2_msgs/msg/Markers',              # optional: may not be installed
+)
+_ALLOWED = {t: (t.rsplit('/', 1)[0].replace('/', '.'), t.rsplit('/', 1)[1])
+            for t in MESSAGE_TYPES}
 
 
 class TopicInfo(NamedTuple):
@@ -49,13 +73,30 @@ def type_name(msg_type):
     return '/'.join(parts)
 
 
+class TypeNotAllowed(ValueError):
+    """A message type name that is not in `MESSAGE_TYPES`: its module is never imported."""
+
+
 def message_class(msg_type):
-    """Python class of a message type name; ``ImportError`` if it is not installed."""
-    pkg, namespace, name = type_name(msg_type).split('/')
+    """
+    Python class of a message type name of `MESSAGE_TYPES`.
+
+    The name (from a bag's schema, a graph's topic type) only selects an entry of the
+    allow-list; the module imported is the entry's, never one the name spells.
+    ``TypeNotAllowed`` (a ``ValueError``) for any other name, ``ImportError`` if an
+    allowed type is not installed (``mocap4r2_msgs`` is optional).
+
+    """
+    name = type_name(msg_type)
+    entry = _ALLOWED.get(name)
+    if entry is None:
+        raise TypeNotAllowed(f'type {name} is not one kc_ros reads or writes (the '
+                             'allow-list kc_ros.io.bag_types.MESSAGE_TYPES)')
+    module, cls = entry
     try:
-        return getattr(importlib.import_module(f'{pkg}.{namespace}'), name)
+        return getattr(importlib.import_module(module), cls)
     except AttributeError:
-        raise ImportError(f'package {pkg} has no message {name}') from None
+        raise ImportError(f'{module} has no message {cls}') from None
 
 
 def interface_file(msg_type, suffix):

@@ -9,13 +9,13 @@ container from the ``mcap`` package.
 """
 
 import json
-import os
 from pathlib import Path
 
 from mcap import __version__ as _mcap_version
 from mcap.writer import CompressionType, Writer
 from rclpy.serialization import serialize_message
 
+from kc_ros.core.atomic import AtomicFile
 from kc_ros.core.errors import BagError
 from kc_ros.io.bag_types import ChannelInfo, interface_file, message_definition, type_name
 from kc_ros.io.qos import qos_yaml
@@ -25,10 +25,13 @@ class BagWriter:
     """
     Write a ROS 2 MCAP bag to a hidden temporary file beside ``path``, renamed on close.
 
-    As a context manager, an exception inside the ``with`` removes the temporary
-    file and leaves ``path`` untouched. An existing ``path`` is refused unless
-    ``force``. ``compression``: 'zstd' (rosbag2's default), 'lz4' or 'none';
-    ``chunk_size`` in bytes (rosbag2's default 768 KiB).
+    The temporary is a `kc_ros.core.atomic.AtomicFile` (random name, ``fsync`` then
+    ``os.replace``; a symlink at ``path`` is replaced, not written through). As a
+    context manager, an exception inside the ``with`` removes the temporary file and
+    leaves ``path`` untouched; so does a failing write or `close` (a full disk: a
+    ``BagError``). An existing ``path`` (or a symlink there) is refused unless ``force``.
+    ``compression``: 'zstd' (rosbag2's default), 'lz4' or 'none'; ``chunk_size`` in
+    bytes (rosbag2's default 768 KiB).
 
     """
 
@@ -37,22 +40,31 @@ class BagWriter:
                  'none': CompressionType.NONE}
         if compression not in kinds:
             raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
-        self.path, self._force = Path(path), force
-        self._check_target()
-        self._tmp = self.path.with_name(f'.{self.path.name}.{os.getpid()}.partial')
+        self.path = Path(path)
+        self._open = False
         try:
-            self._file = open(self._tmp, 'wb')
+            self._out = AtomicFile(self.path, 'wb', overwrite=force)
         except OSError as exc:
-            raise BagError(f'{self.path}: cannot write: {exc.strerror or exc}') from exc
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=kinds[compression])
-        self._writer.start(profile='ros2', library=f'kc_ros bagio; mcap-python {_mcap_version}')
+            raise self._error(exc) from exc
+        self._file = self._out.file
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size,
+                                  compression=kinds[compression])
+            self._writer.start(profile='ros2',
+                               library=f'kc_ros bagio; mcap-python {_mcap_version}')
+        except BaseException as exc:
+            self._out.abort()
+            if isinstance(exc, OSError):
+                raise self._error(exc) from exc
+            raise
         self._schemas = {}   # (name, encoding, data) -> schema id
         self._channels = {}  # topic -> [channel id, type name, next sequence number]
         self._open = True
 
-    def _check_target(self):
-        if self.path.exists() and not self._force:
-            raise BagError(f'{self.path}: file exists (use force to overwrite it)')
+    def _error(self, exc):
+        if isinstance(exc, FileExistsError):
+            return BagError(f'{self.path}: file exists (use force to overwrite it)')
+        return BagError(f'{self.path}: cannot write: {exc.strerror or exc}')
 
     def __enter__(self):
         return self
@@ -121,7 +133,11 @@ class BagWriter:
         publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
         if log_time < 0 or publish_time < 0:
             raise ValueError(f'times must be non-negative ns, got {log_time}, {publish_time}')
-        self._writer.add_message(entry[0], log_time, bytes(data), publish_time, entry[2])
+        try:
+            self._writer.add_message(entry[0], log_time, bytes(data), publish_time, entry[2])
+        except OSError as exc:   # a chunk written out: e.g. the disk is full
+            self.abort()
+            raise self._error(exc) from exc
         entry[2] += 1
 
     def _entry(self, topic):
@@ -138,18 +154,17 @@ class BagWriter:
         """Finish the file (summary, footer) and rename it onto ``path``."""
         if not self._open:
             return
+        self._open = False
         try:
             self._writer.finish()
-            self._file.close()
-            self._open = False
-            self._check_target()
-            os.replace(self._tmp, self.path)
-        except BaseException:
-            self.abort()
+            self._out.commit()   # flush, fsync, rename; removes the temporary if it fails
+        except BaseException as exc:
+            self._out.abort()
+            if isinstance(exc, OSError):
+                raise self._error(exc) from exc
             raise
 
     def abort(self):
         """Discard the bag: close and remove the temporary file; ``path`` is not touched."""
         self._open = False
-        self._file.close()
-        self._tmp.unlink(missing_ok=True)
+        self._out.abort()

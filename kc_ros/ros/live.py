@@ -26,6 +26,7 @@ from rclpy.signals import SignalHandlerOptions
 from kc_ros.core.errors import BagError, ParamError
 from kc_ros.io.bagio import BagReader, BagWriter, message_class, qos_profile_from_metadata
 from kc_ros.io.bagio import qos_yaml
+from kc_ros.io.bag_types import TypeNotAllowed
 from kc_ros.io.layout import absolute_topic, NS_PER_S
 
 # Deep enough that a recorder busy writing a chunk loses nothing at mocap rates.
@@ -103,13 +104,16 @@ class ReplayResult:
     loops: int = 0
     interrupted: bool = False
     unacked: list = field(default_factory=list)
+    skipped: dict = field(default_factory=dict)   # topic -> why it was not replayed
 
     def format(self):
-        """One-line summary (plus a warning line for unacknowledged topics)."""
+        """One-line summary (plus warning lines: topics skipped, unacknowledged)."""
         total = sum(self.counts.values())
         how = 'interrupted after' if self.interrupted else 'published'
         text = (f'{self.path}: {how} {total} messages on {len(self.counts)} topics in '
                 f'{self.wall_s:.2f} s ({self.loops} pass{"es" if self.loops != 1 else ""})')
+        for topic, why in self.skipped.items():
+            text += f'\n  skipped {topic}: {why}'
         if self.unacked:
             text += f'\n  not acknowledged by every subscriber: {", ".join(self.unacked)}'
         return text
@@ -130,7 +134,9 @@ def replay(path, rate=1.0, loop=False, topics=None, wait_for_subscribers=0.0, de
         Start again after the last message (until interrupted). Stamps repeat, so a
         ``kc_node`` drops the repeated frames as not after the previous one.
     topics : sequence of str, optional
-        Only these topics (default all).
+        Only these topics (default all). A topic whose type is not one of
+        `kc_ros.io.bag_types.MESSAGE_TYPES` (or not installed) is an error when named
+        here; by default it is skipped and listed in the result's ``skipped``.
     wait_for_subscribers : float
         Seconds to wait, before the first message, for every publisher to
         have a subscriber (0: start at once, as ``ros2 bag play``).
@@ -159,15 +165,23 @@ def replay(path, rate=1.0, loop=False, topics=None, wait_for_subscribers=0.0, de
         raise BagError(f'{path}: no topic(s) {missing}; it has {sorted(available)}')
     if reader.error:
         raise BagError(reader.error)
-    classes = {}
-    for topic in wanted:
+    classes, skipped = {}, {}
+    for topic in list(wanted):
+        msg_type = available[topic].msg_type
         try:
-            classes[topic] = message_class(available[topic].msg_type)
+            classes[topic] = message_class(msg_type)
         except (ImportError, ValueError) as exc:
-            raise BagError(f'{path}: topic {topic}: type {available[topic].msg_type} is not '
-                           f'installed ({exc})') from exc
+            why = (f'schema refused: {exc}' if isinstance(exc, TypeNotAllowed)
+                   else f'type {msg_type} is not installed ({exc})')
+            if topics:   # asked for by name: an error
+                raise BagError(f'{path}: topic {topic}: {why}') from exc
+            skipped[topic] = why   # every topic: replay the others
+            wanted.remove(topic)
+    if skipped and not wanted:
+        raise BagError(f'{path}: no topic to replay: '
+                       + '; '.join(f'{t}: {w}' for t, w in skipped.items()))
     qos = {t: qos_profile_from_metadata(reader.channel_info(t).metadata) for t in wanted}
-    result = ReplayResult(str(path), dict.fromkeys(wanted, 0))
+    result = ReplayResult(str(path), dict.fromkeys(wanted, 0), skipped=skipped)
     stop = stop if stop is not None else threading.Event()
     graph = _Graph('kc_bag_replay', domain_id)
     start = time.monotonic()
@@ -234,6 +248,7 @@ class RecordResult:
     never_seen: list = field(default_factory=list)
     wall_s: float = 0.0
     interrupted: bool = False
+    refused: dict = field(default_factory=dict)   # topic -> its type, why not recorded
 
     def format(self):
         """Summary lines."""
@@ -242,6 +257,8 @@ class RecordResult:
             lines.append(f'  {topic} ({self.types[topic]}): {n}')
         if self.never_seen:
             lines.append(f'  never published: {", ".join(self.never_seen)}')
+        for topic, why in self.refused.items():
+            lines.append(f'  not recorded: {topic} ({why})')
         return '\n'.join(lines)
 
 
@@ -264,8 +281,10 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
     Record named topics of the live graph to a bag until Ctrl-C, ``duration`` or ``stop``.
 
     Topics are subscribed as soon as they appear in the graph, with the type
-    the graph reports (the first one if publishers disagree). Log and publish
-    times are the receive time (system clock, ns), as ``ros2 bag record``.
+    the graph reports (the first one if publishers disagree); a topic whose type is
+    not one of `kc_ros.io.bag_types.MESSAGE_TYPES` (or not installed) is not subscribed
+    and is listed in the result's ``refused``. Log and publish times are the receive
+    time (system clock, ns), as ``ros2 bag record``.
 
     Parameters
     ----------
@@ -321,18 +340,22 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
     def discover():
         found = dict(graph.node.get_topic_names_and_types())
         for topic in wanted:
-            if topic in subs or not found.get(topic):
+            if topic in subs or topic in result.refused or not found.get(topic):
                 continue
             infos = graph.node.get_publishers_info_by_topic(topic)
             if not infos:
                 continue
             msg_type = found[topic][0]
+            try:
+                cls = message_class(msg_type)
+            except (ImportError, ValueError) as exc:   # not subscribed, not looked at again
+                result.refused[topic] = f'{msg_type}: {exc}'
+                continue
             offered = '\n'.join(qos_yaml(i.qos_profile) for i in infos)
             writer.add_topic(topic, msg_type, metadata={'offered_qos_profiles': offered})
             result.types[topic], result.counts[topic] = msg_type, 0
             subs[topic] = graph.node.create_subscription(
-                message_class(msg_type), topic, on_message(topic), _adapted_qos(infos),
-                raw=True)
+                cls, topic, on_message(topic), _adapted_qos(infos), raw=True)
 
     signalled = threading.Event()
     try:
@@ -344,10 +367,10 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
                     break
                 if stop is not None and stop(result.counts):
                     break
-                if len(subs) < len(wanted) and now >= next_look:
+                if len(subs) + len(result.refused) < len(wanted) and now >= next_look:
                     discover()
                     next_look = now + discovery_period
-                if not announced and len(subs) == len(wanted) and all(
+                if not announced and len(subs) + len(result.refused) == len(wanted) and all(
                         sub.get_publisher_count() for sub in subs.values()):
                     announced = True
                     if on_ready is not None:
@@ -360,7 +383,7 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
         writer.abort()
         raise
     graph.close()
-    result.never_seen = [t for t in wanted if t not in subs]
+    result.never_seen = [t for t in wanted if t not in subs and t not in result.refused]
     result.wall_s = time.monotonic() - start
     writer.close()
     return result

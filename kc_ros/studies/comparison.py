@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 
+from kc_ros.core.atomic import save_figure
 from kc_ros.core.autotune import chosen_parameters
 from kc_ros.core.metrics import effective_lag, eta, format_eta_table
 from kc_ros.core.model import load_model, raw_coordinates
@@ -262,7 +263,8 @@ def plot_lag(curves, path):
     axes[0].legend(fontsize=7)
     fig.suptitle('four-bar: accuracy against lag (dotted: zero-lag offline)')
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)   # atomic: an existing figure stays if this fails
+    plt.close(fig)
 
 
 def main(argv=None):

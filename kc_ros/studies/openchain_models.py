@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kc_ros.core.atomic import write_text
 from kc_ros.core.model import model_from_dict
 from kc_ros.studies.openchain_leg import (body_shape, DOF_NAMES, HIP_IN_PELVIS, KNEE_IN_THIGH,
                                           MARKER_NAMES, POINT_NAMES, SEGMENT_MARKERS,
@@ -140,5 +141,5 @@ def openchain_biomod(path):
     lines += _biomod_segment('thigh', 'pelvis', HIP_IN_PELVIS, ['rotations z'], 8.0,
                              -KNEE_IN_THIGH[1])
     lines += _biomod_segment('shank', 'thigh', KNEE_IN_THIGH, ['rotations z'], 3.5, 0.42)
-    path.write_text('\n'.join(lines))
+    write_text(path, '\n'.join(lines))   # atomic (kc_ros.core.atomic)
     return path

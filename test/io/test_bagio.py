@@ -420,7 +420,7 @@ def test_decode_errors(tmp_path):
         bag.write_serialized('/h', b'\x00\x01', 2)
     reader = BagReader(path)
     assert reader.topics()['/x'].msg_type == 'nope_msgs/msg/Thing'
-    with pytest.raises(BagError, match='topic /x: type nope_msgs/msg/Thing is not installed'):
+    with pytest.raises(BagError, match='topic /x: schema refused: type nope_msgs/msg/Thing is'):
         list(reader.messages(topics='/x'))
     with pytest.raises(BagError, match='topic /h: cannot deserialize message 0'):
         list(reader.messages(topics='/h'))
