@@ -11,6 +11,9 @@
   <maintainer email="kc_ros@example.org">kc_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Each key below is a ROS package of Jazzy or a key of rosdistro's rosdep/python.yaml,
+       except python3-mcap-pip and python3-ezc3d-pip, defined in rosdep/kc_ros.yaml
+       (README, Install with rosdep). -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
@@ -18,17 +21,23 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2launch</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
   <exec_depend>python3-ezc3d-pip</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
 
-  <test_depend>ament_flake8</test_depend>
-  <test_depend>ament_pep257</test_depend>
+  <!-- The tests run with pytest and check the style with flake8 (test/test_lint.py);
+       ament_flake8, ament_pep257 and ament_copyright are not used. -->
   <test_depend>python3-pytest</test_depend>
-  <test_depend>python3-mcap-ros2-support-pip</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-flake8</test_depend>
+  <test_depend>mcap-ros2-support</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -23,3 +23,12 @@ export PATH="$VENV/bin:$PATH"
 export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:-$VENV}"
 export ROS_LOG_DIR="${ROS_LOG_DIR:-${TMPDIR:-/tmp}/kc_ros_logs}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# The ROS 2 tools that PyPI lacks (the ros2 command line, launch, launch_ros, mocap4r2_msgs),
+# once tools/test.sh has added them from ../shared/ros2: their colcon workspace in front.
+# Its setup script reads unset variables: sourced with `set +u`, the caller's -u restored.
+if [ -f "$VENV/.kc_ros2_tools" ] && [ -f "$VENV/../ros2_ws/install/local_setup.bash" ]; then
+  case $- in
+    *u*) set +u; source "$VENV/../ros2_ws/install/local_setup.bash"; set -u ;;
+    *) source "$VENV/../ros2_ws/install/local_setup.bash" ;;
+  esac
+fi

@@ -3,8 +3,11 @@ ROS 2 MCAP bags, written the way rosbag2 (Jazzy, storage ``mcap``) writes them.
 
 Profile ``ros2``; per type a schema with encoding ``ros2msg`` holding rosbag2's
 full definition text; per topic a channel with encoding ``cdr`` and the
-``offered_qos_profiles`` YAML ``ros2 bag play`` reads; zstd chunks. CDR comes
-from ``rclpy.serialization``, the container from the ``mcap`` package.
+``offered_qos_profiles`` YAML ``ros2 bag play`` reads; messages in chunks of about
+768 KiB (uncompressed), each zstd-compressed, as rosbag2 writes them by default
+(`BagWriter` takes ``compression='lz4'`` or ``'none'`` too; every writer of kc_ros keeps
+the default). CDR comes from ``rclpy.serialization``, the container from the ``mcap``
+package.
 
 This module gathers the names of the modules that implement it:
 
