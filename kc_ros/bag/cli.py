@@ -35,6 +35,17 @@ def _window(p, verb):
                    help=WINDOW_HELP.format(what='end of the window', verb=verb))
 
 
+ROS_ARGS_EPILOG = ('rcl sees only the arguments after --ros-args (last on the line), '
+                   'never the options of kc_bag.')
+
+
+def _ros_args(p):
+    """The trailing ``--ros-args ...`` of replay and record: passed to rcl, nothing else is."""
+    p.add_argument('--ros-args', nargs=argparse.REMAINDER, default=[], dest='ros_args',
+                   metavar='ARG', help='the rest of the line goes to rcl, e.g. --ros-args '
+                   '--log-level debug -r __node:=player (-r FROM:=TO remaps there too)')
+
+
 def _parser():
     ap = argparse.ArgumentParser(prog='kc_bag', description=__doc__.split('\n\n')[0],
                                  epilog=EPILOG)
@@ -108,21 +119,40 @@ def _parser():
     _window(p, 'used')
     p.add_argument('--force', action='store_true', help='overwrite the output')
 
-    p = sub.add_parser('replay', help='publish a bag with its recorded timing')
+    p = sub.add_parser('replay', help='publish a bag with its recorded timing',
+                       epilog=ROS_ARGS_EPILOG)
     p.add_argument('input', metavar='IN')
     p.add_argument('--rate', type=float, default=1.0, help='speed factor (1)')
-    p.add_argument('--loop', action='store_true', help='start again at the end')
+    g = p.add_mutually_exclusive_group()
+    g.add_argument('--loop', action='store_true', help='start again at the end, until Ctrl-C')
+    g.add_argument('--loops', type=int, metavar='N', help='replay N times')
     p.add_argument('--topics', nargs='+', metavar='TOPIC', help='only these topics')
-    p.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
-                   help='wait up to S seconds for a subscriber on every topic first')
+    p.add_argument('--start', type=float, default=0.0, metavar='S',
+                   help="begin S seconds after the bag's first log time (0)")
+    p.add_argument('--duration', type=float, metavar='S',
+                   help='replay only the messages logged in the S seconds from --start')
+    p.add_argument('--clock', type=float, nargs='?', const=100.0, metavar='HZ',
+                   help='publish /clock (rosgraph_msgs/msg/Clock) from the log times: before '
+                   'every message and at least HZ times a second between (100); the '
+                   "bag's own /clock is then not replayed")
+    p.add_argument('--remap', action='extend', nargs='+', default=[], metavar='FROM:=TO',
+                   help='publish topic FROM (or /clock) as TO; repeatable')
+    p.add_argument('--wait-for-subscribers', type=int, nargs='?', const=1, default=0,
+                   metavar='N', help='first wait until every replayed topic has N matched '
+                   'subscribers (bare: 1)')
+    p.add_argument('--wait-timeout', type=float, default=30.0, metavar='S',
+                   help='the wait for subscribers fails after S seconds (30; inf: no limit)')
     p.add_argument('--delay', type=float, default=0.0, metavar='S',
                    help='then wait S seconds more before the first message')
+    _ros_args(p)
 
-    p = sub.add_parser('record', help='record topics of the live graph to a bag')
+    p = sub.add_parser('record', help='record topics of the live graph to a bag',
+                       epilog=ROS_ARGS_EPILOG)
     p.add_argument('output', metavar='OUT')
     p.add_argument('--topics', nargs='+', required=True, metavar='TOPIC')
     p.add_argument('--duration', type=float, metavar='S', help='stop after S seconds')
     p.add_argument('--force', action='store_true', help='overwrite OUT')
+    _ros_args(p)
     return ap
 
 

@@ -12,6 +12,6 @@ def run(args):
     def ready(topics):
         print(f'kc_bag record: recording {", ".join(topics)}', file=sys.stderr, flush=True)
     result = live.record(args.output, args.topics, duration=args.duration, force=args.force,
-                         on_ready=ready)
+                         on_ready=ready, ros_args=args.ros_args)
     print(result.format())
     return 0

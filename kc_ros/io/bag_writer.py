@@ -4,8 +4,9 @@ Write ROS 2 MCAP bags the way rosbag2 (Jazzy, storage ``mcap``) writes them.
 Profile ``ros2``; per type a schema with encoding ``ros2msg`` holding rosbag2's full
 definition text (`kc_ros.io.bag_types.message_definition`); per topic a channel with
 encoding ``cdr`` and the ``offered_qos_profiles`` YAML ``ros2 bag play`` reads
-(`kc_ros.io.qos.qos_yaml`); zstd chunks. CDR comes from ``rclpy.serialization``, the
-container from the ``mcap`` package.
+(`kc_ros.io.qos.qos_yaml`); zstd chunks; on close, the ``rosbag2`` metadata record
+(`kc_ros.io.bag_metadata`: rosbag2's bag metadata YAML, ``ros_distro`` included). CDR
+comes from ``rclpy.serialization``, the container from the ``mcap`` package.
 """
 
 import json
@@ -17,6 +18,7 @@ from rclpy.serialization import serialize_message
 
 from kc_ros.core.atomic import AtomicFile
 from kc_ros.core.errors import BagError
+from kc_ros.io.bag_metadata import METADATA_KEY, METADATA_NAME, rosbag2_metadata
 from kc_ros.io.bag_types import ChannelInfo, interface_file, message_definition, type_name
 from kc_ros.io.qos import qos_yaml
 
@@ -59,6 +61,8 @@ class BagWriter:
             raise
         self._schemas = {}   # (name, encoding, data) -> schema id
         self._channels = {}  # topic -> [channel id, type name, next sequence number]
+        self._infos = {}     # topic -> ChannelInfo, for the rosbag2 metadata
+        self._times = None   # [first, last] log time written (ns)
         self._open = True
 
     def _error(self, exc):
@@ -118,6 +122,7 @@ class BagWriter:
         channel_id = self._writer.register_channel(
             topic, info.message_encoding, self._schemas[key], dict(info.metadata))
         self._channels[topic] = [channel_id, info.schema_name, 0]
+        self._infos[topic] = info
 
     def write(self, topic, msg, log_time_ns, publish_time_ns=None):
         """Serialize ``msg`` to CDR and write it; times in integer ns (publish = log if None)."""
@@ -139,6 +144,11 @@ class BagWriter:
             self.abort()
             raise self._error(exc) from exc
         entry[2] += 1
+        times = self._times
+        if times is None:
+            self._times = [log_time, log_time]
+        else:
+            times[0], times[1] = min(times[0], log_time), max(times[1], log_time)
 
     def _entry(self, topic):
         self._check_open()
@@ -151,11 +161,14 @@ class BagWriter:
             raise BagError(f'{self.path}: the bag writer is closed')
 
     def close(self):
-        """Finish the file (summary, footer) and rename it onto ``path``."""
+        """Write the rosbag2 metadata, finish the file (summary, footer), rename it."""
         if not self._open:
             return
         self._open = False
         try:
+            topics = [(t, self._infos[t], entry[2]) for t, entry in self._channels.items()]
+            self._writer.add_metadata(METADATA_NAME, {METADATA_KEY: rosbag2_metadata(
+                self.path.name, topics, self._times)})
             self._writer.finish()
             self._out.commit()   # flush, fsync, rename; removes the temporary if it fails
         except BaseException as exc:

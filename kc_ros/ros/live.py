@@ -2,240 +2,34 @@
 The live side of the bag tool: replay a bag into a ROS graph, record topics to a bag.
 
 A pip install has no ``ros2 bag``; these two do what the tool needs of it.
-``replay`` publishes the recorded CDR bytes unchanged with the recorded timing
-(log times) and the QoS the bag offered (``ros2 bag play``'s rule,
-`kc_ros.io.bagio.qos_profile_from_metadata`). ``record`` finds the types of the
-named topics in the graph, subscribes with ``raw=True`` (no deserialization)
+`replay` (`kc_ros.ros.live_replay`) publishes the recorded CDR bytes unchanged with the
+recorded timing (log times) and the QoS the bag offered, optionally with ``/clock``
+from the log times, a window, loops and remapped names. `record` finds the types of
+the named topics in the graph, subscribes with ``raw=True`` (no deserialization)
 with a QoS adapted to the publishers' offers as ``ros2 bag record`` does, and
-writes a bag that `kc_bag process` and ``score`` accept. Both stop cleanly
-on Ctrl-C (and SIGTERM): the recording is finished and renamed into place.
+writes a bag that `kc_bag process` and ``score`` accept (``/clock`` too, like any
+topic of `kc_ros.io.bag_types.MESSAGE_TYPES`). Both stop cleanly on Ctrl-C (and
+SIGTERM): the recording is finished and renamed into place. Each initialises rcl
+with only the ROS arguments it is given (`kc_ros.ros.live_graph.rcl_args`).
 """
 
 from dataclasses import dataclass, field
-import signal
 import threading
 import time
 
-import rclpy
-from rclpy.context import Context
-from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 
-from kc_ros.core.errors import BagError, ParamError
-from kc_ros.io.bagio import BagReader, BagWriter, message_class, qos_profile_from_metadata
-from kc_ros.io.bagio import qos_yaml
-from kc_ros.io.bag_types import TypeNotAllowed
-from kc_ros.io.layout import absolute_topic, NS_PER_S
+from kc_ros.core.errors import ParamError
+from kc_ros.io.bagio import BagWriter, message_class, qos_yaml
+from kc_ros.io.layout import absolute_topic, NS_PER_S  # noqa: F401 (the one definition)
+from kc_ros.ros.live_graph import Graph, qos_from_dict, StopOnSignal
+from kc_ros.ros.live_replay import remap_names, replay, ReplayResult, SubscriberWait
+
+__all__ = ['record', 'RecordResult', 'replay', 'ReplayResult', 'SubscriberWait',
+           'qos_from_dict', 'remap_names']
 
 # Deep enough that a recorder busy writing a chunk loses nothing at mocap rates.
 RECORD_DEPTH = 1000
-ACK_TIMEOUT_S = 5.0
-
-
-def qos_from_dict(profile):
-    """An rclpy ``QoSProfile`` from the dict of `qos_profile_from_metadata`."""
-    return QoSProfile(
-        history=HistoryPolicy[profile['history'].upper()], depth=int(profile['depth']),
-        reliability=ReliabilityPolicy[profile['reliability'].upper()],
-        durability=DurabilityPolicy[profile['durability'].upper()])
-
-
-class _Graph:
-    """An rclpy context, node and executor of their own; signals left to Python."""
-
-    def __init__(self, name, domain_id=None):
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            self.node = rclpy.create_node(name, context=self.context,
-                                          start_parameter_services=False)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
-        except BaseException:
-            self.context.try_shutdown()
-            raise
-
-    def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-
-class _StopOnSignal:
-    """
-    In the main thread, make SIGINT and SIGTERM set ``event`` instead of raising.
-
-    The loops check the event between messages, so a signal never lands in the
-    middle of writing a bag; a second signal raises KeyboardInterrupt.
-
-    """
-
-    def __init__(self, event):
-        self.event = event
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.event.is_set():
-            raise KeyboardInterrupt
-        self.event.set()
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        return False
-
-
-@dataclass
-class ReplayResult:
-    """What `replay` published: per-topic counts, wall time, interrupted or not."""
-
-    path: str
-    counts: dict = field(default_factory=dict)
-    wall_s: float = 0.0
-    loops: int = 0
-    interrupted: bool = False
-    unacked: list = field(default_factory=list)
-    skipped: dict = field(default_factory=dict)   # topic -> why it was not replayed
-
-    def format(self):
-        """One-line summary (plus warning lines: topics skipped, unacknowledged)."""
-        total = sum(self.counts.values())
-        how = 'interrupted after' if self.interrupted else 'published'
-        text = (f'{self.path}: {how} {total} messages on {len(self.counts)} topics in '
-                f'{self.wall_s:.2f} s ({self.loops} pass{"es" if self.loops != 1 else ""})')
-        for topic, why in self.skipped.items():
-            text += f'\n  skipped {topic}: {why}'
-        if self.unacked:
-            text += f'\n  not acknowledged by every subscriber: {", ".join(self.unacked)}'
-        return text
-
-
-def replay(path, rate=1.0, loop=False, topics=None, wait_for_subscribers=0.0, delay=0.0,
-           domain_id=None, stop=None):
-    """
-    Publish the messages of a bag with their recorded timing.
-
-    Parameters
-    ----------
-    path : str or Path
-        The bag.
-    rate : float
-        Speed factor (> 0): 2 plays twice as fast.
-    loop : bool
-        Start again after the last message (until interrupted). Stamps repeat, so a
-        ``kc_node`` drops the repeated frames as not after the previous one.
-    topics : sequence of str, optional
-        Only these topics (default all). A topic whose type is not one of
-        `kc_ros.io.bag_types.MESSAGE_TYPES` (or not installed) is an error when named
-        here; by default it is skipped and listed in the result's ``skipped``.
-    wait_for_subscribers : float
-        Seconds to wait, before the first message, for every publisher to
-        have a subscriber (0: start at once, as ``ros2 bag play``).
-    delay : float
-        Seconds to wait after that (``ros2 bag play --delay``), e.g. for the
-        subscribers' side of discovery to settle.
-    domain_id : int, optional
-        ROS domain (default: ``ROS_DOMAIN_ID``).
-    stop : threading.Event, optional
-        Stops the replay when set (from another thread); Ctrl-C and SIGTERM set it too.
-
-    Returns
-    -------
-    ReplayResult
-
-    """
-    if not rate > 0:
-        raise ParamError(f'rate: must be > 0, got {rate!r}')
-    if not delay >= 0 or not wait_for_subscribers >= 0:
-        raise ParamError('delay and wait_for_subscribers: must be >= 0 seconds')
-    reader = BagReader(path)
-    available = reader.topics()
-    wanted = sorted(available) if not topics else list(topics)
-    missing = [t for t in wanted if t not in available]
-    if missing:
-        raise BagError(f'{path}: no topic(s) {missing}; it has {sorted(available)}')
-    if reader.error:
-        raise BagError(reader.error)
-    classes, skipped = {}, {}
-    for topic in list(wanted):
-        msg_type = available[topic].msg_type
-        try:
-            classes[topic] = message_class(msg_type)
-        except (ImportError, ValueError) as exc:
-            why = (f'schema refused: {exc}' if isinstance(exc, TypeNotAllowed)
-                   else f'type {msg_type} is not installed ({exc})')
-            if topics:   # asked for by name: an error
-                raise BagError(f'{path}: topic {topic}: {why}') from exc
-            skipped[topic] = why   # every topic: replay the others
-            wanted.remove(topic)
-    if skipped and not wanted:
-        raise BagError(f'{path}: no topic to replay: '
-                       + '; '.join(f'{t}: {w}' for t, w in skipped.items()))
-    qos = {t: qos_profile_from_metadata(reader.channel_info(t).metadata) for t in wanted}
-    result = ReplayResult(str(path), dict.fromkeys(wanted, 0), skipped=skipped)
-    stop = stop if stop is not None else threading.Event()
-    graph = _Graph('kc_bag_replay', domain_id)
-    start = time.monotonic()
-    try:
-        with _StopOnSignal(stop):
-            pubs = {t: graph.node.create_publisher(classes[t], t, qos_from_dict(qos[t]))
-                    for t in wanted}
-            deadline = time.monotonic() + wait_for_subscribers
-            while (time.monotonic() < deadline and not _stopped(stop)
-                   and not all(p.get_subscription_count() for p in pubs.values())):
-                time.sleep(0.01)
-            stop.wait(delay)
-            start = time.monotonic()
-            offset = 0.0   # seconds of replay time before this pass
-            while not _stopped(stop):
-                first = last = None
-                for topic, data, log_ns, _ in reader.messages(wanted, decode=False):
-                    if first is None:
-                        first = log_ns
-                    last = log_ns
-                    due = start + offset + (log_ns - first) / NS_PER_S / rate
-                    while True:
-                        if _stopped(stop):
-                            break
-                        left = due - time.monotonic()
-                        if left <= 0:
-                            break
-                        time.sleep(min(left, 0.1))
-                    if _stopped(stop):
-                        break
-                    pubs[topic].publish(bytes(data))
-                    result.counts[topic] += 1
-                result.loops += 1
-                if not loop or first is None:
-                    break
-                # the next pass starts one mean message interval after this one ended
-                n = sum(result.counts.values()) / result.loops
-                step = (last - first) / NS_PER_S / max(n - 1, 1)
-                offset += ((last - first) / NS_PER_S + step) / rate
-            for topic, pub in pubs.items():
-                if _stopped(stop):   # interrupted: do not wait for acknowledgements
-                    break
-                if qos[topic]['reliability'] == 'reliable' and pub.get_subscription_count():
-                    if not pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
-                        result.unacked.append(topic)
-    finally:
-        result.wall_s = time.monotonic() - start
-        result.interrupted = stop.is_set()
-        graph.close()
-    return result
-
-
-def _stopped(stop):
-    return stop.is_set()
 
 
 @dataclass
@@ -276,7 +70,7 @@ def _adapted_qos(infos):
 
 
 def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
-           on_ready=None, discovery_period=0.1):
+           on_ready=None, discovery_period=0.1, *, ros_args=()):
     """
     Record named topics of the live graph to a bag until Ctrl-C, ``duration`` or ``stop``.
 
@@ -306,6 +100,9 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
         matched to a publisher (the CLI prints a line to stderr then).
     discovery_period : float
         Seconds between looks at the graph for topics not found yet.
+    ros_args : sequence of str
+        ROS arguments for rcl (what follows ``--ros-args`` on a command line); rcl reads
+        nothing else.
 
     Returns
     -------
@@ -321,7 +118,7 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
     result = RecordResult(str(path))
     start = time.monotonic()
     try:
-        graph = _Graph('kc_bag_record', domain_id)
+        graph = Graph('kc_bag_record', domain_id, ros_args)
     except BaseException:
         writer.abort()
         raise
@@ -359,7 +156,7 @@ def record(path, topics, duration=None, force=False, domain_id=None, stop=None,
 
     signalled = threading.Event()
     try:
-        with _StopOnSignal(signalled):
+        with StopOnSignal(signalled):
             next_look = 0.0
             while not signalled.is_set():
                 now = time.monotonic()

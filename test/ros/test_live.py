@@ -1,10 +1,10 @@
 """
 Tests of kc_bag replay and record (kc_ros.ros.live) over a real DDS graph.
 
-Each test has its own ROS_DOMAIN_ID (200-229; the node tests use 100-199) and
-localhost discovery. The command-line tests run ``python -m kc_ros.bag`` as
-subprocesses, as a user would; the others run `replay` and `record` in
-threads, each with its own rclpy context. Every wait has a deadline.
+Each test has its own ROS_DOMAIN_ID (200-229; the node tests use 100-199,
+test_replay_clock 70-99) and localhost discovery. The command-line tests run
+``python -m kc_ros.bag`` as subprocesses, as a user would; the others run `replay`
+and `record` in threads, each with its own rclpy context. Every wait has a deadline.
 """
 
 import itertools
@@ -21,6 +21,7 @@ from mcap.reader import make_reader
 import numpy as np
 import pytest
 from sensor_msgs.msg import PointCloud2
+import yaml
 
 from kc_ros.bag import main
 from kc_ros.io.bagio import BagReader, BagWriter
@@ -33,7 +34,7 @@ pytestmark = pytest.mark.filterwarnings(
 
 ROOT = Path(__file__).resolve().parents[2]
 PARAMS = ROOT / 'config' / 'kc_node.yaml'
-NODE = ROOT / 'kc_ros' / 'node.py'
+NODE = ROOT / 'kc_ros' / 'ros' / 'node.py'
 _DOMAINS = itertools.count(200 + (os.getpid() % 3) * 10)   # 10 ids per test session
 
 
@@ -152,7 +153,8 @@ def test_replay_into_record_reproduces_the_bag(tmp_path, procs, fourbar_bag):
     recorder = procs(['-m', 'kc_ros.bag', 'record', recorded, '--topics', *topics], domain)
     player = procs(['-m', 'kc_ros.bag', 'replay', fourbar_bag, '--rate', '2', '--topics',
                     '/markers', '/truth/coordinates', '/truth/markers',
-                    '--wait-for-subscribers', '20', '--delay', '0.5'], domain)
+                    '--wait-for-subscribers', '--wait-timeout', '20', '--delay', '0.5'],
+                   domain)
     recorder.wait_for_line('kc_bag record: recording', timeout=20)
     code, out, err = player.finish(timeout=30)
     assert code == 0, err
@@ -167,6 +169,13 @@ def test_replay_into_record_reproduces_the_bag(tmp_path, procs, fourbar_bag):
         assert all(map(same_payload, messages, want[topic])), topic
     info = BagReader(recorded).summary()
     assert info['complete'] and info['profile'] == 'ros2'
+    with open(recorded, 'rb') as f:   # rosbag2's metadata record, as the writer's other bags
+        records = [(m.name, m.metadata) for m in make_reader(f).iter_metadata()]
+    assert [name for name, _ in records] == ['rosbag2']
+    meta = yaml.safe_load(records[0][1]['serialized_metadata'])
+    assert meta['ros_distro'] == (os.environ.get('ROS_DISTRO') or 'jazzy')
+    assert {t['topic_metadata']['name']: t['message_count']
+            for t in meta['topics_with_message_count']} == {t: 201 for t in got}
     # process and score accept the recording, and score it as the original
     for bag in (recorded, fourbar_bag):
         assert main(['process', str(bag), str(tmp_path / f'{bag.stem}_out.mcap'),
@@ -217,7 +226,8 @@ def test_replay_loops_until_stopped(tmp_path):
                          stop=lambda counts: counts.get('/markers', 0) >= 50
                          or time.monotonic() > deadline)
     player = in_thread(live.replay, short, rate=4.0, loop=True, topics=['/markers'],
-                       wait_for_subscribers=20, delay=0.3, domain_id=domain, stop=stop_replay)
+                       wait_for_subscribers=1, wait_timeout=20, delay=0.3, domain_id=domain,
+                       stop=stop_replay)
     assert ready.wait(20), 'the recorder never matched the replay'
     result = joined(*recorder, timeout=40)
     stop_replay.set()
@@ -287,8 +297,8 @@ def test_node_outputs_equal_process(tmp_path, procs, fourbar_bag):
         code = node.popen.poll()
         raise AssertionError(f'kc_node outputs never appeared (node exit status {code}); '
                              f'stderr: {"".join(node.err)}')
-    replayed = live.replay(stream, topics=['/markers'], wait_for_subscribers=20, delay=0.5,
-                           domain_id=domain)
+    replayed = live.replay(stream, topics=['/markers'], wait_for_subscribers=1,
+                           wait_timeout=20, delay=0.5, domain_id=domain)
     replay_done.set()
     assert replayed.counts == {'/markers': 203}
     joined(*recorder, timeout=45)
