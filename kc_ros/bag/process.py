@@ -13,6 +13,7 @@ from sensor_msgs.msg import PointCloud2
 
 from kc_ros.bag.common import (CLOUD, INPUT_TOPIC, NODE_NAME, OUTPUT_TOPICS, absolute_topic,
                                as_model, as_params, Progress)
+from kc_ros.bag.input_checks import LogOrder, no_frames, NoFramesError
 from kc_ros.core.errors import BagError
 from kc_ros.core.pipeline import Pipeline
 from kc_ros.core.stats import recovery_report
@@ -171,6 +172,8 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         raise BagError(f'{in_path}: the input topic {input_topic} is an output topic')
     reader = BagReader(in_path)
     topics = reader.topics()
+    if reader.error and input_topic not in topics:   # cut before its channel
+        raise BagError(f'{reader.error}; {out_path} not written')
     if input_topic not in topics:
         raise BagError(f'{in_path}: no topic {input_topic}; it has {sorted(topics)}')
     if topics[input_topic].msg_type != CLOUD:
@@ -178,6 +181,8 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
                        f'{topics[input_topic].msg_type}, not {CLOUD}')
     if reader.error:
         raise BagError(f'{reader.error}; {out_path} not written')
+    if not topics[input_topic].message_count:
+        raise NoFramesError(no_frames(in_path, input_topic, topics))
     window.check(topics[input_topic].message_count)   # frame:N now, seconds when read
     run = _Run(model, params, input_topic, zero_lag=zero_lag)
     summary = run.summary
@@ -196,6 +201,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
             writer.add_topic(topic, msg_type, depth=params['qos_depth'])
         write = writer.write_serialized
         log_ns = 0
+        order = LogOrder(in_path, input_topic, reader.summary()['indexed'])
         for topic, data, log_ns, publish_ns in window.messages(reader.messages(decode=False),
                                                                input_topic):
             if topic in OUTPUT_TOPICS:
@@ -204,9 +210,12 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
             write(topic, data, log_ns, publish_ns)
             summary.messages_copied += 1
             if topic == input_topic:
+                order.check(log_ns)
                 for out_topic, out_data, out_ns in run.frame(data, log_ns):
                     write(out_topic, out_data, out_ns, out_ns)
                 bar.update(run.stream.frames_in)
+        if not run.stream.frames_in:
+            raise NoFramesError(no_frames(in_path, input_topic, topics))
         for out_topic, out_data, log_ns in run.finish(log_ns):
             write(out_topic, out_data, log_ns, log_ns)
         summary.wall_s = time.perf_counter() - start
@@ -216,7 +225,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         writer.abort()
         bar.close()
         if isinstance(exc, BagError) and str(exc).startswith(str(in_path)):
-            raise BagError(f'{exc}; {out_path} not written') from exc
+            raise type(exc)(f'{exc}; {out_path} not written') from exc
         raise
     bar.close()
     return summary
@@ -333,7 +342,7 @@ class _Run:
             summary.worst_residual = stream.worst[0]
             summary.worst_residual_stamp_ns = _stamp_ns(stream.worst[1])
         summary.tuned = dict(pipe.tuned)
-        summary.recovery = recovery_report(pipe)
+        summary.recovery = recovery_report(pipe, stream.stamp_restarts)
         if pipe.ekf is not None:
             summary.filter_events = {
                 'repartitions': pipe.ekf.repartitions,
@@ -350,14 +359,22 @@ def _stamp_ns(tag):
 
 
 def run(args):
-    """``kc_bag process``: exit status 1 if a frame failed with an internal error."""
+    """
+    ``kc_bag process``: exit status 1 if a frame failed with an internal error, or if the
+    input topic holds no message (the error lists the topics the bag holds; no output).
+    """
     from kc_ros.core.params import load_params, parse_override
     params = args.params
     if args.param:
         params = load_params(params, dict(parse_override(o) for o in args.param))
-    summary = process(args.input, args.output, params=params, model=args.model,
-                      input_topic=args.input_topic, force=args.force, progress=args.progress,
-                      zero_lag=args.zero_lag, start=args.start, end=args.end)
+    try:
+        summary = process(args.input, args.output, params=params, model=args.model,
+                          input_topic=args.input_topic, force=args.force,
+                          progress=args.progress, zero_lag=args.zero_lag, start=args.start,
+                          end=args.end)
+    except NoFramesError as exc:
+        print(f'kc_bag process: error: {exc}', file=sys.stderr)
+        return 1
     print(summary.format())
     if summary.dropped.get('internal_error'):
         print(f'kc_bag process: {summary.dropped["internal_error"]} frames failed with an '

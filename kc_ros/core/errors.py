@@ -18,9 +18,13 @@ class FrameError(KcError):
     An input frame cannot be used; the message says why, ``reason`` in one word.
 
     Reasons of the pipeline: ``'time'``, ``'stamp_order'``, ``'shape'``,
-    ``'all_missing'``, ``'calibrating'``, ``'smoother'``; of message conversion
-    (`kc_ros.ros.conversions.CloudFormatError`): ``'point_count'``, ``'fields'``,
-    ``'datatype'``, ``'endianness'``, ``'layout'``, ``'truncated'``.
+    ``'all_missing'``, ``'calibrating'``, ``'smoother'``; of the stream
+    (`kc_ros.core.stream.Stream`): ``'stamp_jump'`` (`kc_ros.core.stamps.StampGuard`),
+    ``'restart'`` (held by the pipeline when the parameters changed); of message
+    conversion (`kc_ros.ros.conversions`): ``'bad_stamp'`` (`stamp_to_sec`) and, of a
+    `CloudFormatError`, ``'point_count'``, ``'fields'``, ``'datatype'``,
+    ``'endianness'``, ``'layout'``, ``'truncated'``. A frame refused leaves the estimator
+    state as it was (``'calibrating'`` frames aside: they calibrate the model).
     """
 
     def __init__(self, message, reason='frame'):

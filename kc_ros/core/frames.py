@@ -55,14 +55,18 @@ def check_frame(model, t, markers, after=None):
     """
     try:
         t = float(t)
-    except (TypeError, ValueError):
-        raise FrameError(f'time {t!r} is not a number', 'time') from None
+    except (TypeError, ValueError, OverflowError):
+        raise FrameError(f'time {t!r:.40} is not a number', 'time') from None
     if not math.isfinite(t):
         raise FrameError(f'time {t!r} is not finite', 'time')
     if after is not None and t <= after:
         raise FrameError(f'stamp {t:.9f} s is not after the previous frame '
                          f'({after:.9f} s)', 'stamp_order')
-    m = np.asarray(markers, float)
+    try:
+        m = np.asarray(markers, float)
+    except (TypeError, ValueError, OverflowError):   # text, ragged lists, objects
+        raise FrameError(f'markers are not an array of numbers: {type(markers).__name__}',
+                         'shape') from None
     if m.ndim != 2 or m.shape[0] != model.n_markers or m.shape[1] not in (model.dimension, 3):
         raise FrameError(f'markers must have shape ({model.n_markers}, 3), got {m.shape}',
                          'shape')
@@ -255,6 +259,20 @@ class FrameBuilder:
         self._count += 1
         return frame
 
+    def through(self, estimator, t, m, weights, tag):
+        """
+        The `Frame` of a checked frame through ``estimator.advance``: the estimates ready.
+
+        A frame the estimator refuses (`FrameError`) leaves this builder as it was (frame
+        time, angle references, count): a refused frame changes no state.
+        """
+        kept = (self.last_t, self._angle_ref, self._count)
+        try:
+            return estimator.advance(self.prepare(t, m, weights, tag))
+        except FrameError:
+            self.last_t, self._angle_ref, self._count = kept
+            raise
+
     def first_guess(self, q_star, seen, placed=False):
         """
         Start values from one frame's markers: body shapes, rules, assembly, neighbours.
@@ -282,6 +300,8 @@ class FrameBuilder:
         from_markers = np.isfinite(P[:model.n_points]).all(axis=1)
         if model.shapes and not from_markers.all():
             assemble_unseen(model, P)
+        # Fixed points are neighbours too (partner indices past the points are theirs).
+        P = np.vstack([P, model.fixed[:, :3]]) if len(model.fixed_names) else P
         known = np.isfinite(P).all(axis=1)
         rng = np.random.default_rng(0)
         for _ in range(3):     # neighbours of neighbours for chains of unknown points
@@ -294,6 +314,7 @@ class FrameBuilder:
                     P[i] = P[near].mean(axis=0) + 0.1 * model.length_scale * \
                         rng.standard_normal(3) * (np.arange(3) < dim)
                     known[i] = True
+        P, known = P[:model.n_points], known[:model.n_points]
         P[~known] = 0.0
         guess[:self._n_pc] = P[:model.n_points, :dim].ravel()
         if model.n_angles:

@@ -13,8 +13,8 @@ from kc_ros.core.pipeline import DOWNWEIGHTED, RECONSTRUCTED, UNRECOVERABLE
 
 # Drop reasons always listed in /diagnostics (`kc_ros.core.errors.FrameError.reason`)
 REASONS = ('point_count', 'fields', 'datatype', 'endianness', 'layout', 'truncated',
-           'time', 'shape', 'all_missing', 'stamp_order', 'calibrating', 'smoother',
-           'internal_error')
+           'bad_stamp', 'time', 'stamp_jump', 'stamp_order', 'shape', 'all_missing',
+           'calibrating', 'smoother', 'restart', 'internal_error')
 
 
 def frame_reason(exc):
@@ -27,6 +27,8 @@ class FrameStats:
 
     def __init__(self):
         self.received = self.published = self.missed = self.restarts = self.changes = 0
+        self.stamp_restarts = 0   # runs of jumping stamps that restarted the stream
+        self.next_seq = None      # sequence number of the frame about to be pushed
         self.n_ok = self.not_converged = self.iterations_sum = self.downweighted = 0
         self.dropped = dict.fromkeys(REASONS, 0)
         self.last, self._seq, self.reported = None, None, (0, 0)   # (drops, errors) reported
@@ -43,6 +45,7 @@ class FrameStats:
         if seq is not None and self._seq is not None and seq > self._seq:
             self.missed += seq - self._seq - 1
         self._seq = seq if seq is not None else self._seq
+        self.next_seq = seq   # for the stamp check of the frame pushed next
 
     def frame(self, est, ms):
         """Account one processed frame (its `Estimate`, compute time in ms)."""
@@ -112,16 +115,18 @@ def tuning_report(pipeline):
     return out
 
 
-def recovery_report(pipeline):
+def recovery_report(pipeline, stamp_restarts=0):
     """
     Key-values of what the pipeline did to keep the stream sound, for /diagnostics.
 
     ``resets``: frames whose estimator state was unusable (not finite, absurd) and was
-    restarted; ``markers.implausible``: marker samples treated as missing because no
-    model could place them there; ``warm_starts.replaced``: warm starts replaced by the
-    markers' first guess (the last frame had not converged, or was far from the markers).
+    restarted, plus ``stamp_restarts``, the times the stream restarted because its stamps
+    had moved to a new time (`kc_ros.core.stamps.StampGuard`); ``markers.implausible``:
+    marker samples treated as missing because no model could place them there;
+    ``warm_starts.replaced``: warm starts replaced by the markers' first guess (the last
+    frame had not converged, or was far from the markers).
 
     """
-    return {'resets': str(pipeline.resets),
+    return {'resets': str(pipeline.resets + stamp_restarts),
             'markers.implausible': str(pipeline.implausible_markers),
             'warm_starts.replaced': str(pipeline.warm_starts_replaced)}

@@ -7,14 +7,28 @@ returns a `Step`: the estimates that are ready, with their compute time, and the
 refused, late drops of held frames included. Refusals follow one rule everywhere: a
 `FrameError` is dropped with its reason, any other exception is an internal error (a bug
 must not stop the stream). No ROS import: the caller converts messages and encodes outputs.
+
+Every frame received is accounted for, once: an estimate out, or a drop with its reason
+(but a bug in `Pipeline.flush` is one 'internal_error' for all the frames it held).
+Two events restart the stream. A run of frames whose stamps jump to a new time
+(`kc_ros.core.stamps.StampGuard`) restarts it at the first frame after the run: the frames
+the old stream still holds come out first (as at its end, `Pipeline.flush`), then the
+pipeline starts again as at the stream's start (counted in the ``resets`` of
+/diagnostics, a warning logged). A parameter change (`restart`) goes on with a new
+pipeline: the frames the old one still held (the lag, the frames held for 'auto' values)
+are dropped as ``restart``, not computed with the parameters just replaced.
 """
 
-from collections import namedtuple
+from collections import deque, namedtuple
+import logging
 import math
 import time
 
 from kc_ros.core.errors import FrameError
+from kc_ros.core.stamps import StampGuard
 from kc_ros.core.stats import frame_reason, FrameStats, recovery_report, tuning_report
+
+_log = logging.getLogger(__name__)
 
 Output = namedtuple('Output', 'estimate ms diagnostics')
 Output.__doc__ = """
@@ -69,6 +83,8 @@ class Stream:
     Parameters
     ----------
     pipeline : Pipeline
+        Its parameters give the stamp check (``input.max_stamp_jump``,
+        ``input.stamp_jump_frames``).
     clock : callable, optional
         ``clock(tag) -> int``, the stream time of a frame in nanoseconds (a bag's stamps).
         With it, /diagnostics key-values come with the first estimate at least
@@ -79,7 +95,7 @@ class Stream:
     ----------
     pipeline : Pipeline
     stats : FrameStats
-        Counters since the stream started (kept across `restart`).
+        Counters since the stream started (kept across restarts).
     first_drops : dict
         Reason -> (tag, message) of the first frame dropped for it.
     worst : tuple or None
@@ -98,6 +114,8 @@ class Stream:
         self._newest_tag = None   # of the last frame pushed
         self._diag_at = None      # clock of the last /diagnostics (or of the first estimate)
         self._since = 0           # estimates out since the last /diagnostics
+        self._guard = StampGuard.from_params(pipeline.params)
+        self._pending = deque()   # tags of the frames the pipeline holds, in input order
 
     # -- counters ---------------------------------------------------------------------
     @property
@@ -147,18 +165,30 @@ class Stream:
 
         ``convert(msg) -> (t, markers)`` runs inside the frame's compute time, and its
         errors are counted by the same rule as the pipeline's (`FrameError`: its reason;
-        any other exception: 'internal_error').
+        any other exception: 'internal_error'). Then the stamp check (with the sequence
+        number given to `FrameStats.sequence` just before, if any): a frame refused as
+        ``stamp_jump`` never reaches the pipeline; the first after a run of them restarts
+        the stream (the old stream's last estimates come first in the `Step`).
         """
         self.stats.received += 1
         self._newest_tag = tag
+        before, t = None, None
+        seq, self.stats.next_seq = self.stats.next_seq, None   # `FrameStats.sequence`
         try:
             start = time.perf_counter()
             t, markers = convert(msg)
+            if self._guard.check(t, seq):
+                before = self._restart_at(t)
+                start = time.perf_counter()
             ests = self.pipeline.push(t, markers, tag=tag)
             ms = 1e3 * (time.perf_counter() - start)
         except Exception as exc:   # a FrameError, or a bug that must not stop the stream
-            return self._step([], 0.0, [self._refused(exc, tag)])
-        return self._step(ests, ms / max(len(ests), 1))
+            if getattr(exc, 'reason', None) == 'calibrating':
+                self._guard.accepted(t, seq)     # held for calibration: the clock moved
+            return self._joined(before, self._step([], 0.0, [self._refused(exc, tag)]))
+        self._guard.accepted(t, seq)
+        self._pending.append(tag)
+        return self._joined(before, self._step(ests, ms / max(len(ests), 1)))
 
     def refuse(self, reason, message, tag=None):
         """Count a frame received that could not even be converted; return the `Step`."""
@@ -177,23 +207,37 @@ class Stream:
         """
         The estimates still held (lag, zero lag, tuning) at the end of the stream.
 
-        An exception of `Pipeline.flush` is counted as one 'internal_error' drop. With a
-        ``clock``, `Step.diagnostics` closes the stream.
+        An exception of `Pipeline.flush` is counted as one 'internal_error' drop (and the
+        frames still held are then lost with it). With a ``clock``, `Step.diagnostics`
+        closes the stream.
         """
-        try:
-            ests, drops = self.pipeline.flush(), []
-        except Exception as exc:   # a bug must not lose what came out before
-            ests = []
-            drops = [self._drop('internal_error', repr(exc), self._fault_tag())]
-        step = self._step(ests, 0.0, drops)
+        step = self._flushed()
         if self.clock is not None and self._since:
             step = step._replace(diagnostics=self.diagnostics())
         return step
 
     def restart(self, pipeline):
-        """Go on with a new pipeline (new parameters); the counters stay, a change counted."""
+        """
+        Go on with a new pipeline (new parameters); return the `Step` of the old one.
+
+        The frames the old pipeline still holds (the lag, frames held for 'auto' values)
+        are dropped with reason 'restart'; the counters stay, a change is counted, and the
+        stamp check starts again with the new parameters (the stream starts again).
+        """
+        late = self._step([], 0.0)
+        drops = late.drops + [self._drop('restart', 'held by the pipeline when the '
+                                         'parameters changed (the stream restarted)', tag)
+                              for tag in self._pending]
+        self._pending.clear()
         self.pipeline = pipeline
         self.stats.changes += 1
+        self._guard = StampGuard.from_params(pipeline.params)
+        return Step([], drops, None)
+
+    @property
+    def stamp_restarts(self):
+        """Times a run of jumping stamps restarted the stream (in ``resets``)."""
+        return self.stats.stamp_restarts
 
     # -- /diagnostics -----------------------------------------------------------------
     def diagnostics(self):
@@ -203,7 +247,7 @@ class Stream:
         stats = self.stats.report(pipe.params['diagnostics_period'])
         stats.update(model=pipe.model.name, method=pipe.params['method'])
         stats.update(tuning_report(pipe))
-        stats.update(recovery_report(pipe))
+        stats.update(recovery_report(pipe, self.stats.stamp_restarts))
         return stats
 
     # -- inside -----------------------------------------------------------------------
@@ -225,10 +269,56 @@ class Stream:
         """Count the late drops, then the estimates (in this order: /diagnostics see both)."""
         drops = list(drops)
         for tag, exc in self.pipeline.take_late_drops():
+            self._settle(tag)
             drops.append(self._drop(frame_reason(exc), str(exc), tag))
         return Step([self._output(est, ms) for est in ests], drops, None)
 
+    def _flushed(self):
+        """`Pipeline.flush` as a `Step` (its exception: one 'internal_error' drop)."""
+        try:
+            ests, drops = self.pipeline.flush(), []
+        except Exception as exc:   # a bug must not lose what came out before
+            ests = []
+            drops = [self._drop('internal_error', repr(exc), self._fault_tag())]
+            self._pending.clear()
+        return self._step(ests, 0.0, drops)
+
+    def _restart_at(self, t):
+        """The stamps moved to ``t`` for good: flush the stream, start it again there."""
+        pipe = self.pipeline
+        step = self._flushed()
+        held = self._pending
+        if held:    # a frame neither out nor dropped: count it, never lose it silently
+            step.drops.extend(self._drop('restart', 'held when the stream restarted', tag)
+                              for tag in held)
+            held.clear()
+        pipe.reset()
+        last = self._guard.last
+        self._guard.reset()
+        self._diag_at = None       # /diagnostics by the new stamps
+        self.stats.stamp_restarts += 1
+        _log.warning(f'the stamps jumped from {last:.9f} s to {t:.9f} s for '
+                     f'{self._guard.run_frames + 1} frames in a row: the stream restarts '
+                     f'there (restart {self.stats.stamp_restarts})')
+        return step
+
+    @staticmethod
+    def _joined(before, step):
+        """``step`` after the `Step` of a restart (None: none)."""
+        if before is None:
+            return step
+        return Step(before.outputs + step.outputs, step.drops + before.drops, None)
+
+    def _settle(self, tag):
+        """The frame of ``tag`` is out (or dropped late): no longer held."""
+        held = self._pending
+        for i, pending in enumerate(held):
+            if pending is tag:
+                del held[i]
+                return
+
     def _output(self, est, ms):
+        self._settle(est.tag)
         stats = self.stats
         stats.published += 1
         stats.frame(est, ms)

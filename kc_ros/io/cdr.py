@@ -172,8 +172,8 @@ def cloud_from_cdr(data):
     A fast path for `process`: about 3x faster than ``deserialize_message`` for
     small clouds, as the layout part (fields, steps) repeats from frame to
     frame and is parsed once. Returns None for anything it does not read
-    (another encapsulation, a string that is not UTF-8, bytes that run
-    short), so the caller falls back to ``deserialize_message``.
+    (another encapsulation, a string that is not UTF-8 or holds a NUL, bytes
+    that run short), so the caller falls back to ``deserialize_message``.
 
     Returns
     -------
@@ -189,7 +189,7 @@ def cloud_from_cdr(data):
         sec, nanosec, n = struct.unpack_from('<iII', body, 0)
         if n < 1 or body[11 + n] != 0:
             return None
-        frame_id = bytes(body[12:11 + n]).decode()
+        frame_id = _text(bytes(body[12:11 + n]))
         at = 12 + n
         at += -at % 4
         # height .. row_step: the fields' names make its length vary; find its end
@@ -215,6 +215,13 @@ def cloud_from_cdr(data):
         return None
 
 
+def _text(raw):
+    """A CDR string's bytes as text; one with a NUL inside is left to rclpy (it cuts there)."""
+    if b'\x00' in raw:
+        raise ValueError('NUL inside a string')
+    return raw.decode()
+
+
 def _parse_layout(raw):
     height, width, n_fields = struct.unpack_from('<III', raw, 0)
     at, fields = 12, []
@@ -222,7 +229,7 @@ def _parse_layout(raw):
         (n,) = struct.unpack_from('<I', raw, at)
         if n < 1 or raw[at + 3 + n] != 0:
             raise ValueError('bad field name')
-        name = raw[at + 4:at + 3 + n].decode()
+        name = _text(raw[at + 4:at + 3 + n])
         at += 4 + n
         at += -at % 4
         offset, datatype, count = struct.unpack_from('<IBxxxI', raw, at)

@@ -60,6 +60,7 @@ class NewmarkPath(Estimator):
         q_start = track.warm_start(frame)
         measured = frame.measured.copy()
         q_in = np.where(measured, frame.q_star, q_start)
+        kept = smoother._count.copy()  # a refused frame must leave the smoother as it was
         if frame.restart:
             smoother.reset()
         elif self._doubtful is not None:
@@ -67,6 +68,7 @@ class NewmarkPath(Estimator):
         try:
             v, a = smoother.step(frame.h, q_in)
         except ParamError as exc:      # e.g. a cut-off above this frame interval's Nyquist
+            smoother._count[:] = kept  # the only state changed before step raises
             raise FrameError(str(exc), 'smoother') from None
         q, qd, qdd, proj, weights = self.projection.project(frame, q_in, v.copy(), a.copy(),
                                                             measured)
