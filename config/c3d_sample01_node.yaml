@@ -1,6 +1,6 @@
 # Parameters for the cluster model of the c3d.org sample 01 trial
 # (kc_node --ros-args --params-file config/c3d_sample01_node.yaml, or kc_bag process --params).
-kc_node:
+/**:
   ros__parameters:
     model: c3d_sample01_clusters_calibrated.yaml   # functional joint centres from the walk itself
     method: kcp

@@ -3,7 +3,7 @@
 #      kc_bag process IN.mcap OUT.mcap --params config/fourbar_ekf.yaml [--zero-lag]
 # Fixed noise values (no frames held for tuning); 'auto' chooses them on the first
 # tuning.frames frames instead (kc_compare shows both).
-kc_node:
+/**:
   ros__parameters:
     model: fourbar.yaml
     method: ekf

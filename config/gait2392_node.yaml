@@ -1,7 +1,7 @@
 # Parameters for the gait2392 lower-limb model on the OpenSim subject01 trials
 # (kc_node --ros-args --params-file config/gait2392_node.yaml, or kc_bag process --params).
 # Every parameter is documented in kc_node.yaml; only those that differ are set here.
-kc_node:
+/**:
   ros__parameters:
     model: gait2392_lower_calibrated.yaml   # calibrated on the static trial (kc_bag calibrate)
     method: kcp

@@ -1,7 +1,7 @@
 # Parameters of kc_node (and of `kc_bag process --params`): DESIGN.md, Parameters.
 # Run: kc_node --ros-args --params-file config/kc_node.yaml [-p smoother.gamma:=2.0]
 # Floats must be written with a decimal point (40.0, not 40): ROS parameters are typed.
-kc_node:
+/**:
   ros__parameters:
     # Model file; a relative path resolves against this file's folder, then the
     # package config folder (share/kc_ros/config). Changing it at runtime reloads the model.
@@ -13,31 +13,39 @@ kc_node:
     # raw: no projection (smoother only)
     method: kcp
     smoother:
-      gamma: 3.5                # Newmark gamma (eq. 6), dimensionless, >= 1/2 (cutoff_hz 0)
+      gamma: 3.5                # Newmark gamma (eq. 6), dimensionless, in [1/2, 1e6] (cutoff_hz 0)
       beta: 40.0                # Newmark beta (eq. 5), dimensionless, >= (1/2 + gamma)^2 / 4
-      cutoff_hz: 0.0            # Hz; > 0 derives gamma and beta from this cut-off and `damping`;
-                                # auto: cut-off and damping chosen on the first tuning.frames
-                                # frames (best prediction of the markers 30 ms ahead)
+                                # and <= 1e12
+      cutoff_hz: 0.0            # Hz; > 0 (0.01 to 1e5) derives gamma and beta from this cut-off
+                                # and `damping`; auto: cut-off and damping chosen on the first
+                                # tuning.frames frames (best prediction of the markers 30 ms
+                                # ahead)
       lag_frames: 0             # frames; N > 0 publishes frame n - N smoothed with frames up to n
-                                # (fixed-lag RTS smoother, stamped with frame n - N); 0 = causal
+                                # (fixed-lag RTS smoother, stamped with frame n - N); 0 = causal;
+                                # at most 1000
       damping: 0.707            # damping ratio of the cut-off pole pair, in (0, 1]; chosen with
                                 # the cut-off when cutoff_hz is auto
-      max_gap: 0.2              # s; a gap between frames longer than this restarts the smoother
+      max_gap: 0.2              # s; a gap between frames longer than this restarts the smoother,
+                                # in (0, 3600]
     projection:
-      penalty: 1.0e+6           # penalty factor alpha of eqs. (10)-(12), dimensionless, > 0
+      penalty: 1.0e+6           # penalty factor alpha of eqs. (10)-(12), dimensionless,
+                                # in (0, 1e12]
       tolerance: 1.0e-10        # relative convergence tolerance (times the model length for |dq|,
-                                # its square for |Phi|), dimensionless, > 0
-      max_iterations: 50        # position iterations per frame, >= 1
+                                # its square for |Phi|), dimensionless, in (0, 1]
+      max_iterations: 50        # position iterations per frame, in [1, 1000]
     kalman:                     # ekf, and the smoother of kcp/kc/raw when lag_frames > 0
-      measurement_noise: auto   # m; SD of a marker coordinate; auto: chosen on the first frames
-      process_noise: auto       # m s^-2.5; jerk noise density of the markers' motion; auto
+      measurement_noise: auto   # m; SD of a marker coordinate, in (0, 1000]; auto: chosen on the
+                                # first frames
+      process_noise: auto       # m s^-2.5; jerk noise density of the markers' motion, in (0, 1e9];
+                                # auto
     tuning:
-      frames: 100               # frames held at the start to choose the auto values, >= 30
+      frames: 100               # frames held at the start to choose the auto values, in [30, 1e5]
     input:
       max_distance: 0.0         # m; a marker farther than this from its last estimate is missing
                                 # in that frame (so always is one beyond 1e6 m, or farther from
                                 # most other markers than the model allows by 10 model lengths);
-                                # 0 = 1e4 times the model length (its longest distance)
+                                # 0 = 1e4 times the model length (its longest distance);
+                                # at most 1e6
       max_stamp_jump: 1.0       # s; a frame stamped further ahead of the last one is dropped
                                 # (stamp_jump) without moving the clock, in [0.001, 86400]
       stamp_jump_frames: 10     # this many stamp_jump frames in a row restart the stream there
@@ -45,12 +53,13 @@ kc_node:
       threshold: 0.0            # m; > 0: a marker farther than this from the consistent model is
                                 # down-weighted (weight (threshold / distance)^2, 0 beyond 3
                                 # thresholds) and the frame
-                                # projected again; 0 = off
-      iterations: 3             # reweighting passes per frame, >= 1
+                                # projected again; 0 = off; at most 1e6
+      iterations: 3             # reweighting passes per frame, in [1, 20]
     calibration:
       frames: 0                 # frames; > 0 calibrates a model with open lengths from the first
                                 # frames of the stream (they are dropped, reason `calibrating`);
-                                # 0 = such a model is refused
-    qos_depth: 100              # messages; queue depth of the subscription and publishers, >= 1
-                                # (read-only: fixed when the node starts)
-    diagnostics_period: 1.0     # s between /diagnostics messages, > 0
+                                # 0 = such a model is refused; at most 1e6
+    qos_depth: 100              # messages; queue depth of the subscription and publishers,
+                                # in [1, 1e4] (read-only: fixed when the node starts)
+    diagnostics_period: 1.0     # s between /diagnostics messages, in [1e-6, 3600]; below 0.1 s
+                                # one after each frame at most (and every 0.1 s without frames)

@@ -1,6 +1,6 @@
 # Parameters for the cluster model of the OpenSim walking5 trial (opensim_walking5.c3d, 250 Hz)
 # (kc_node --ros-args --params-file config/walking5_node.yaml, or kc_bag process --params).
-kc_node:
+/**:
   ros__parameters:
     model: walking5_clusters_calibrated.yaml   # functional joint centres from the walk itself
     method: kcp

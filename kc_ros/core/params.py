@@ -8,38 +8,27 @@ flattened to dotted names (``smoother.gamma``), the names used by
 and by ``set_parameters``.
 """
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 import math
-import os
 from pathlib import Path
-import re
-import sys
 from types import MappingProxyType
 
-import yaml
-
+from kc_ros.core.config_files import config_dirs, config_path, resolve_config_path  # noqa: F401
 from kc_ros.core.errors import ParamError
 from kc_ros.core.projector import METHODS as PROJECTOR_METHODS
 from kc_ros.core.smoother import check_newmark, newmark_from_cutoff
+from kc_ros.core.yaml_files import load_yaml_file, load_yaml_text, MAX_DEPTH
+from kc_ros.core.yaml_files import short_repr as _show
 
-
-class _Loader(yaml.SafeLoader):
-    """YAML 1.1 loader that also reads exponents without a sign (1.0e6) as floats, as ROS does."""
-
-
-_Loader.add_implicit_resolver(
-    'tag:yaml.org,2002:float',
-    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-    |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
-    |[-+]?\.(?:inf|Inf|INF)
-    |\.(?:nan|NaN|NAN))$''', re.X),
-    list('-+0123456789.'))
 
 METHODS = PROJECTOR_METHODS + ('ekf',)
 # The fewest frames 'auto' can tune on: the residual analysis needs 20 samples
 # (kc_ros.core.tuning.MIN_SAMPLES) and the EKF likelihood as many after its 10-frame burn-in.
 MIN_TUNING_FRAMES = 30
+# The lowest non-zero cut-off: below it the pole pair at a mocap step size is 1 to the last
+# bit (1 + a1 + a2 in smoother.newmark_from_cutoff rounds to 0).
+MIN_CUTOFF_HZ = 0.01
 
 
 @dataclass(frozen=True)
@@ -72,8 +61,8 @@ class Param:
         Said after the range in the error message (what a special value means).
     condition : str
         When the range applies: '' always (`validate` checks it); else the parameter is
-        used only then, and its range is part of a check of several parameters done by
-        `validate` in that case (its range is then a necessary condition).
+        used only then, and its lower bound is part of a check of several parameters done
+        by `validate` in that case (a necessary condition); its upper bound always holds.
     constraint : str
         A further condition involving other parameters, checked by `validate`.
     read_only : bool
@@ -118,9 +107,10 @@ class Param:
         text = self.range_text() + (f' ({self.hint})' if self.hint else '')
         return text + " or 'auto'" if self.auto else text
 
-    def contains(self, value):
-        """Whether a number lies in the range (bounds as given, open or closed)."""
-        if self.low is not None and (value < self.low or self.low_open and value == self.low):
+    def contains(self, value, low=True):
+        """Whether a number lies in the range (bounds as given, open or closed; `low`: both)."""
+        if low and self.low is not None and (value < self.low
+                                             or self.low_open and value == self.low):
             return False
         return self.high is None or not (value > self.high
                                          or self.high_open and value == self.high)
@@ -139,10 +129,12 @@ class Param:
 
 
 def _number(x):
-    """A bound as written in the texts: 0 and 1, not 0.0 and 1.0."""
+    """A bound as written in the texts: 0, 1 and 3600, not 0.0, 1.0; 1e12 and 1e-6."""
     if x is None:
         return ''
-    return str(int(x)) if float(x).is_integer() else repr(x)
+    if float(x).is_integer() and (isinstance(x, int) or abs(x) < 1e5):
+        return str(int(x))
+    return f'{x:g}'.replace('e+', 'e').replace('e-0', 'e-').replace('e0', 'e')
 
 
 _F = float
@@ -153,42 +145,45 @@ TABLE = (
           '(Silva-Ambrosio: drivers held, Newton-Raphson for the rest) | ekf (extended Kalman '
           'filter on the independent coordinates, markers as measurements) | raw (no '
           'projection)', choices=METHODS),
-    Param('smoother.gamma', _F, 3.5, 'Newmark gamma (eq. 6)', low=0.5,
+    Param('smoother.gamma', _F, 3.5, 'Newmark gamma (eq. 6)', low=0.5, high=1.0e6,
           condition='used and checked when cutoff_hz is 0'),
-    Param('smoother.beta', _F, 40.0, 'Newmark beta (eq. 5)', low=0.25,
+    Param('smoother.beta', _F, 40.0, 'Newmark beta (eq. 5)', low=0.25, high=1.0e12,
           constraint='>= (1/2 + gamma)^2 / 4', condition='used and checked when cutoff_hz is 0'),
     Param('smoother.cutoff_hz', _F, 0.0, "> 0 derives gamma and beta from this cut-off and "
           "damping for each step size; 'auto' chooses it and the damping on the first "
           "tuning.frames frames (the pair whose consistent output best predicts the markers "
-          "30 ms ahead)", unit='Hz', low=0.0, auto=True, hint='0 = use gamma and beta'),
+          "30 ms ahead)", unit='Hz', low=0.0, high=1.0e5, auto=True,
+          hint=f'0 = use gamma and beta; else >= {MIN_CUTOFF_HZ:g}'),
     Param('smoother.damping', _F, 0.707, "damping ratio of the cut-off pole pair; chosen with "
           "the cut-off when cutoff_hz is 'auto'", low=0.0, high=1.0, low_open=True),
     Param('smoother.lag_frames', int, 0, 'N > 0 publishes frame n - N smoothed with the frames '
           'up to n (fixed-lag Rauch-Tung-Striebel smoother; for kcp, kc and raw it replaces '
           'Newmark by a constant-acceleration Kalman smoother per coordinate); 0 = causal',
-          unit='frames', low=0),
+          unit='frames', low=0, high=1000),
     Param('smoother.max_gap', _F, 0.2, 'a gap between frames longer than this restarts the '
-          'smoother', unit='s', low=0.0, low_open=True),
+          'smoother', unit='s', low=0.0, high=3600.0, low_open=True),
     Param('projection.penalty', _F, 1.0e6, 'penalty factor alpha of eqs. (10)-(12)', low=0.0,
-          low_open=True),
+          high=1.0e12, low_open=True),
     Param('projection.tolerance', _F, 1.0e-10, 'relative convergence tolerance (times the '
-          'model length for |dq|, its square for |Phi|)', low=0.0, low_open=True),
-    Param('projection.max_iterations', int, 50, 'position iterations per frame', low=1),
+          'model length for |dq|, its square for |Phi|)', low=0.0, high=1.0, low_open=True),
+    Param('projection.max_iterations', int, 50, 'position iterations per frame', low=1,
+          high=1000),
     Param('kalman.measurement_noise', _F, 'auto', "standard deviation of a marker coordinate, "
           "for ekf and the lag smoother; 'auto': maximum likelihood of the innovations (ekf) "
           "or the residual analysis's noise level, on the first tuning.frames frames",
-          unit='m', low=0.0, low_open=True, auto=True),
+          unit='m', low=0.0, high=1.0e3, low_open=True, auto=True),
     Param('kalman.process_noise', _F, 'auto', "jerk noise density of the markers' motion (the "
           "square root of its spectral density q); the filter's cut-off is about "
           "(q / (r h))^(1/6) / (2 pi) Hz; 'auto' as kalman.measurement_noise",
-          unit='m s^-2.5', low=0.0, low_open=True, auto=True),
+          unit='m s^-2.5', low=0.0, high=1.0e9, low_open=True, auto=True),
     Param('tuning.frames', int, 100, "held at the start of a stream (and after a restart of "
           "the tuning) to choose the 'auto' values, then processed", unit='frames',
-          low=MIN_TUNING_FRAMES),
+          low=MIN_TUNING_FRAMES, high=100000),
     Param('input.max_distance', _F, 0.0, 'a marker farther than this from its last estimate '
           'is treated as missing in that frame, and so always is one beyond 1e6 m or farther '
           'from most other markers than the model allows by 10 model lengths (its longest '
-          'distance); 0 = 1e4 model lengths', unit='m', low=0.0, hint='0 = 1e4 model lengths'),
+          'distance); 0 = 1e4 model lengths', unit='m', low=0.0, high=1.0e6,
+          hint='0 = 1e4 model lengths'),
     Param('input.max_stamp_jump', _F, 1.0, 'a frame stamped more than this after the last '
           'accepted one is dropped (reason stamp_jump) without moving the clock', unit='s',
           low=1.0e-3, high=86400.0),
@@ -196,15 +191,16 @@ TABLE = (
           'the stream at the new time (counted in resets)', unit='frames', low=1, high=100000),
     Param('outliers.threshold', _F, 0.0, '> 0: a marker farther than this from the consistent '
           'model is down-weighted (weight (threshold / distance)^2, 0 beyond 3 thresholds) and '
-          'the frame projected again; 0 = off', unit='m', low=0.0, hint='0 = off'),
-    Param('outliers.iterations', int, 3, 'reweighting passes per frame', low=1),
+          'the frame projected again; 0 = off', unit='m', low=0.0, high=1.0e6, hint='0 = off'),
+    Param('outliers.iterations', int, 3, 'reweighting passes per frame', low=1, high=20),
     Param('calibration.frames', int, 0, '> 0 calibrates a model with open lengths from the '
           'first frames of the stream (they are dropped, reason calibrating); 0 = such a model '
-          'is refused', unit='frames', low=0),
+          'is refused', unit='frames', low=0, high=1000000),
     Param('qos_depth', int, 100, 'queue depth of the subscription and the publishers; fixed '
-          'when the node starts', unit='messages', low=1, read_only=True),
-    Param('diagnostics_period', _F, 1.0, 'time between /diagnostics messages', unit='s', low=0.0,
-          low_open=True),
+          'when the node starts', unit='messages', low=1, high=10000, read_only=True),
+    Param('diagnostics_period', _F, 1.0, 'time between /diagnostics messages; the node sends '
+          'one at most every 1 ms, and below 0.1 s only after frames came in (a short period '
+          'gives one after each frame)', unit='s', low=1.0e-6, high=3600.0),
 )
 PARAMS = MappingProxyType({p.name: p for p in TABLE})
 # name: (default, description with unit and range)
@@ -252,10 +248,20 @@ class Params:
 
 
 def _flatten(mapping, source, prefix=''):
+    """Nested mappings -> dotted names (a ROS file's nesting, or overrides given in code)."""
+    if mapping is None:
+        return {}
+    if not isinstance(mapping, Mapping):
+        where = f'{prefix[:-1]}: ' if prefix else ''
+        raise ParamError(f'{source}: {where}parameters must be a mapping of names to values, '
+                         f'got {_show(mapping)}')
+    if prefix.count('.') >= MAX_DEPTH:   # no parameter is that deep (a cycle in code is)
+        raise ParamError(f'{source}: unknown parameter {_show(prefix[:-1])} (nested deeper '
+                         f'than {MAX_DEPTH} levels)')
     out = {}
-    for key, value in (mapping or {}).items():
+    for key, value in mapping.items():
         name = f'{prefix}{key}'
-        if isinstance(value, dict):
+        if isinstance(value, Mapping):
             out.update(_flatten(value, source, name + '.'))
         else:
             out[name] = value
@@ -281,12 +287,12 @@ def validate(values, source='<parameters>'):
     Raises
     ------
     ParamError
-        ``'{source}: {name}: must be ..., got {value!r}'``.
+        ``'{source}: {name}: must be ..., got {value!r}'`` (a long value cut short).
 
     """
-    unknown = sorted(set(values) - set(PARAMS))
+    unknown = sorted((name for name in values if name not in PARAMS), key=repr)
     if unknown:
-        raise ParamError(f'{source}: unknown parameter {unknown[0]!r} '
+        raise ParamError(f'{source}: unknown parameter {_show(unknown[0])} '
                          f'(known: {", ".join(PARAMS)})')
     out = {p.name: values.get(p.name, p.default) for p in TABLE}
     for p in TABLE:
@@ -294,9 +300,12 @@ def validate(values, source='<parameters>'):
     for p in TABLE:
         if p.choices and out[p.name] not in p.choices:
             raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, '
-                             f'got {out[p.name]!r}')
+                             f'got {_show(out[p.name])}')
+    cutoff = out['smoother.cutoff_hz']
+    p = PARAMS['smoother.cutoff_hz']
+    if cutoff != 'auto' and (not p.contains(cutoff) or 0 < cutoff < MIN_CUTOFF_HZ):
+        raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, got {cutoff!r}')
     try:
-        cutoff = out['smoother.cutoff_hz']
         if cutoff != 'auto' and cutoff > 0:
             # The step size is only known from the stream (a cut-off above its Nyquist
             # frequency drops frames with that reason); check the map well below Nyquist.
@@ -306,9 +315,11 @@ def validate(values, source='<parameters>'):
         raise ParamError(f'{source}: {exc}') from None
     for p in TABLE:
         value = out[p.name]
-        if p.type is float and not p.condition and value != 'auto' and not p.contains(value):
+        # gamma and beta: their upper bounds here, used or not; where used (cutoff_hz 0),
+        # the stability region below stands for their lower bounds, its message says why
+        if p.type is float and value != 'auto' and not p.contains(value, low=not p.condition):
             raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, got {value!r}')
-    if out['smoother.cutoff_hz'] == 0:
+    if cutoff == 0:
         try:
             check_newmark(out['smoother.gamma'], out['smoother.beta'])
         except ParamError as exc:
@@ -320,19 +331,23 @@ def _typed(p, value, source):
     """The value of parameter `p` as its type, its type and integer range checked."""
     if p.type is str:
         if not isinstance(value, str) or not value:
-            raise ParamError(f'{source}: {p.name}: must be a non-empty string, got {value!r}')
+            raise ParamError(f'{source}: {p.name}: must be a non-empty string, '
+                             f'got {_show(value)}')
         return value
     if p.auto and isinstance(value, str):
         if value != 'auto':
-            raise ParamError(f"{source}: {p.name}: must be a number or 'auto', got {value!r}")
+            raise ParamError(f"{source}: {p.name}: must be a number or 'auto', "
+                             f"got {_show(value)}")
         return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)) \
-            or not math.isfinite(value):
-        raise ParamError(f'{source}: {p.name}: must be a finite number, got {value!r}')
+    # True is an int in Python, not a number here; an int beyond a float's range is no
+    # finite number either (math.isfinite would raise OverflowError on it).
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+            abs(value) < 1e300 if isinstance(value, int) else math.isfinite(value)):
+        raise ParamError(f'{source}: {p.name}: must be a finite number, got {_show(value)}')
     if p.type is float:
         return float(value)
     if int(value) != value or not p.contains(value):
-        raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, got {value!r}')
+        raise ParamError(f'{source}: {p.name}: must be {p.must_be()}, got {_show(value)}')
     return int(value)
 
 
@@ -361,14 +376,8 @@ def load_params(path=None, overrides=None):
     if path is not None:
         path = Path(path)
         source = str(path)
+        data = load_yaml_file(path, ParamError, 'parameters file')
         base = path.resolve().parent
-        try:
-            data = yaml.load(path.read_text(), Loader=_Loader)
-        except OSError as exc:
-            raise ParamError(f'{path}: cannot read parameters file ({exc.strerror or exc})') \
-                from None
-        except yaml.YAMLError as exc:
-            raise ParamError(f'{path}: not valid YAML ({exc})') from None
         values = _flatten(_node_section(data, source), source)
     if overrides:
         values.update(_flatten(overrides, source))
@@ -379,53 +388,27 @@ def parse_override(text):
     """``'name:=value'`` -> (name, value), the value read as YAML (as ``ros2 run -p``)."""
     name, sep, value = str(text).partition(':=')
     if not sep or not name:
-        raise ParamError(f'parameter override {text!r}: expected NAME:=VALUE')
-    try:
-        return name.strip(), yaml.load(value, Loader=_Loader)
-    except yaml.YAMLError as exc:
-        raise ParamError(f'parameter override {text!r}: not a YAML value ({exc})') from None
+        raise ParamError(f'parameter override {_show(text)}: expected NAME:=VALUE')
+    return name.strip(), load_yaml_text(value, f'parameter override {_show(text)}', ParamError)
 
 
 def _node_section(data, source, node_name='kc_node'):
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ParamError(f'{source}: a parameters file must be a mapping')
+        raise ParamError(f'{source}: a parameters file must be a mapping, got a '
+                         f'{type(data).__name__}')
     for key in (node_name, '/' + node_name, '/**'):
         section = data.get(key)
         if isinstance(section, dict):
             if 'ros__parameters' not in section:
                 raise ParamError(f'{source}: {key}: missing ros__parameters')
-            return section['ros__parameters'] or {}
+            params = section['ros__parameters']
+            if params is not None and not isinstance(params, dict):
+                raise ParamError(f'{source}: {key}: ros__parameters must be a mapping of '
+                                 f'names to values, got {_show(params)}')
+            return params or {}
     if any(isinstance(v, dict) and 'ros__parameters' in v for v in data.values()):
         raise ParamError(f'{source}: no section for node {node_name!r} or /** '
-                         f'(found {", ".join(map(str, data))})')
+                         f'(found {_show(", ".join(data))[1:-1]})')
     return data
-
-
-def config_dirs():
-    """Folders searched for shipped config files: the source tree, then the installed share."""
-    dirs = [Path(__file__).resolve().parents[2] / 'config']
-    for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) + [sys.prefix]:
-        if prefix:
-            dirs.append(Path(prefix) / 'share' / 'kc_ros' / 'config')
-    return [d for d in dirs if d.is_dir()]
-
-
-def config_path(name):
-    """Path of a shipped config file (e.g. 'fourbar.yaml')."""
-    return resolve_config_path(name, None, 'config file')
-
-
-def resolve_config_path(name, base_dir, what):
-    """Resolve `name` against base_dir, the package config folders and the working folder."""
-    p = Path(name).expanduser()
-    if p.is_absolute():
-        if p.is_file():
-            return p
-        raise ParamError(f'{what}: {p} does not exist')
-    tried = ([base_dir] if base_dir else []) + config_dirs() + [Path.cwd()]
-    for d in tried:
-        if (d / p).is_file():
-            return d / p
-    raise ParamError(f'{what}: {name!r} not found (looked in {", ".join(map(str, tried))})')

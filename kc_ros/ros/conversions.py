@@ -25,6 +25,7 @@ from kc_ros.io.layout import (cloud_layout, DATATYPE_NAMES, FLOAT_TYPES, joint_s
 
 _INT32 = (-2**31, 2**31 - 1)
 _INT64 = (-2**63, 2**63 - 1)
+_MAX_STEP = 2**31 - 1    # numpy's largest item size
 
 _LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
            'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
@@ -35,7 +36,8 @@ class CloudFormatError(FrameError):
     An input point cloud cannot be read; ``reason`` says why in one word.
 
     Reasons: ``'point_count'``, ``'fields'``, ``'datatype'``, ``'endianness'``,
-    ``'layout'`` (point_step or row_step too small for the fields), ``'truncated'``.
+    ``'layout'`` (point_step or row_step too small for the fields, or point_step beyond
+    2^31 - 1 bytes), ``'truncated'``.
 
     """
 
@@ -57,6 +59,8 @@ def _cloud_dtype(fields, point_step):
         have = [f[0] for f in fields]
         raise CloudFormatError(
             'fields', f'point cloud lacks field(s) {missing}; it has {have}')
+    if point_step > _MAX_STEP:
+        raise CloudFormatError('layout', f'point_step {point_step} is beyond {_MAX_STEP} bytes')
     formats, offsets = [], []
     for name in XYZ:
         offset, datatype, count = found[name]
@@ -130,8 +134,9 @@ def markers_from_cloud(msg, n_markers):
             'truncated', f'point cloud data has {buf.nbytes} bytes, its layout needs {needed}')
     points = np.ndarray((height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step))
     markers = np.empty((n_markers, 3))
-    for i, name in enumerate(XYZ):
-        markers[:, i] = points[name].ravel()
+    with np.errstate(invalid='ignore'):   # a signalling float32 NaN: a missing marker
+        for i, name in enumerate(XYZ):
+            markers[:, i] = points[name].ravel()
     # missing: any coordinate NaN or inf, or all three exactly 0 (NaN counts as non-zero)
     missing = ~(np.isfinite(markers).all(axis=1) & markers.any(axis=1))
     if missing.any():
@@ -326,14 +331,25 @@ def stamp_to_ns(stamp):
 
 def stamp_to_sec(stamp):
     """
-    Seconds (float) of a ``builtin_interfaces/Time``: the float nearest its exact time.
+    Seconds (float) of a capture stamp, a ``builtin_interfaces/Time``: the float nearest it.
 
     The one conversion of the node and the bag tool (`sec_from_ns` of its nanoseconds).
     ``sec + nanosec / 1e9`` and ``ns * 1e-9`` round twice and may be an ulp off it; the
     pipeline rounds its steps to the nanosecond (`kc_ros.core.frames.time_step`), so that
     such a difference changes no result.
+
+    Raises
+    ------
+    FrameError
+        Reason ``'bad_stamp'``: ``nanosec`` outside [0, 1e9) (the ROS rule; 4e9 would read
+        as 4 s later) or a negative ``sec`` (no capture time is before 1970).
+
     """
-    return sec_from_ns(stamp_to_ns(stamp))
+    sec, nanosec = int(stamp.sec), int(stamp.nanosec)
+    if not 0 <= nanosec < NS_PER_S or sec < 0:
+        raise FrameError(f'stamp sec {sec}, nanosec {nanosec} is not a capture time '
+                         f'(needs sec >= 0 and 0 <= nanosec < 1e9)', 'bad_stamp')
+    return sec_from_ns(sec * NS_PER_S + nanosec)
 
 
 def sec_from_ns(ns):
@@ -396,6 +412,8 @@ def _additional_constraints(p):
     parts = []
     if p.choices or (p.type is float and (p.low_open or p.high_open)):
         parts.append(p.range_text())
+    if p.hint:   # what a special value means; a cut-off's gap above 0 (0 or >= 0.01)
+        parts.append(f'({p.hint})')
     text = ', '.join(parts + [text for text in (p.constraint, p.condition) if text])
     return f"{text} or 'auto'".strip() if p.auto else text
 

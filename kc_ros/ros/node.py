@@ -5,13 +5,23 @@ Each ``markers`` cloud is converted, pushed through the stream (the per-frame dr
 ``kc_bag process`` uses too) and its estimates published with the input's header.
 Parameters are the rows of `kc_ros.core.params.TABLE`, declared with the descriptors made
 from it and checked by the bag tool's `validate` at start and on every ``set_parameters``.
-``kc_node --ros-args --params-file config/kc_node.yaml``; exit status 0 after Ctrl-C or
-SIGTERM, 2 for invalid parameters or model.
+Every callback (frames, parameter changes, timers) is a boundary: an exception in it is
+an internal error that is counted, logged at most once a second and shown in /diagnostics
+(``internal_error.last``); it never reaches the executor. A parameter change that fails in
+any way is refused with the reason, the old values and pipeline staying.
+
+``kc_node [--debug] --ros-args --params-file config/kc_node.yaml``; exit status 0 after
+Ctrl-C or SIGTERM, 2 for invalid parameters, model or command line, 1 for a failure of the
+node itself, each with one line ``kc_node: not starting: ...`` (or ``kc_node: stopped:
+...``) on stderr; ``--debug`` before ``--ros-args`` (or ``KC_DEBUG=1``) adds the traceback.
 """
 
 import gc
+import math
+import os
 from pathlib import Path
 import sys
+import traceback
 from types import MappingProxyType
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -27,14 +37,20 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from trajectory_msgs.msg import JointTrajectory
 
-from kc_ros.core.errors import KcError, ParamError
+from kc_ros.core.errors import KcError, ModelError, ParamError
 from kc_ros.core.model import load_model
 from kc_ros.core.params import Params, PARAMS, SPEC, validate
 from kc_ros.core.pipeline import Pipeline
 from kc_ros.core.stream import Stream
-from kc_ros.ros.conversions import (cloud_from_points, descriptor_range_text, descriptors,
-                                    diagnostics_from_stats, joint_state_from_estimate,
-                                    markers_from_cloud, stamp_to_sec, trajectory_from_estimate)
+from kc_ros.core.yaml_files import load_yaml_file, short_repr
+from kc_ros.ros.conversions import (cloud_from_points, descriptors, diagnostics_from_stats,
+                                    joint_state_from_estimate, markers_from_cloud,
+                                    stamp_to_sec, trajectory_from_estimate)
+
+# The /diagnostics timer runs at most every MIN_TICK; with a period shorter than IDLE it
+# publishes only after frames came in (at most once per frame), else every IDLE seconds.
+MIN_TICK, IDLE = 1e-3, 0.1
+USAGE = 'usage: kc_node [--debug] --ros-args [--params-file FILE] [-p NAME:=VALUE ...]'
 
 
 class KcNode(Node):
@@ -59,13 +75,15 @@ class KcNode(Node):
         super().__init__('kc_node', **kwargs)
         try:
             self._params = self._declare(params_dir)
-            self._model = load_model(self._params.model_path())
+            self._model = _load_model(self._params.model_path())
             pipeline = Pipeline(self._model, self._params, background_tuning=True)
             pipeline.warm_up()
         except BaseException:
             self.destroy_node()
             raise
         self._stream, self._warn = Stream(pipeline), {}   # reason -> logger: a throttle each
+        self._fault = None                                  # text of the last internal error
+        self._diag_received, self._idle = -1, 0             # frames in at the last, ticks since
         depth = self._params['qos_depth']
         # keep-last, volatile; a best-effort reader matches reliable writers too
         qos_in = QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -78,7 +96,7 @@ class KcNode(Node):
             ('consistent/coordinates', JointTrajectory), ('joint_states', JointState),
             ('/diagnostics', DiagnosticArray))}
         self._sub = self.create_subscription(PointCloud2, 'markers', self._on_markers, qos_in)
-        self._timer = self.create_timer(self._params['diagnostics_period'], self._diagnose)
+        self._timer, self._idle_ticks = self._diagnostics_timer(self._params['diagnostics_period'])
         # releases the frames held for 'auto' when its background search ends between frames
         self._collector = self.create_timer(0.05, self._collect)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -92,88 +110,164 @@ class KcNode(Node):
             try:
                 values[name] = self.declare_parameter(name, PARAMS[name].default, desc).value
             except ParameterException as exc:
-                raise self._declare_error(name, desc, exc) from None
+                raise self._declare_error(name, exc) from None
         source = self.get_fully_qualified_name()
         unknown = sorted(n for n in self._parameter_overrides if not self.has_parameter(n))
         if unknown:   # rclpy ignores them; load_params refuses them
-            raise ParamError(f'{source}: unknown parameter {unknown[0]!r} '
+            raise ParamError(f'{source}: unknown parameter {short_repr(unknown[0])} '
                              f'(known: {", ".join(SPEC)})')
         return Params(MappingProxyType(validate(values, source)), source, params_dir)
 
-    def _declare_error(self, name, desc, exc):
+    def _declare_error(self, name, exc):
         """The ParamError for an override rclpy refused (a float needs a point: 40.0)."""
         value = self._parameter_overrides[name].value
         why = f'must be of type {PARAMS[name].type.__name__}' if isinstance(exc, TypeRefused) \
             else str(exc)
-        if isinstance(exc, ValueRefused):
-            why = f'must be {descriptor_range_text(desc)}'
-        return ParamError(f'{self.get_fully_qualified_name()}: {name}: {why}, got {value!r}')
+        if isinstance(exc, ValueRefused):   # outside the descriptor's range: the table's words
+            why = f'must be {PARAMS[name].must_be()}'
+        return ParamError(f'{self.get_fully_qualified_name()}: {name}: {why}, '
+                          f'got {short_repr(value)}')
 
+    # -- callbacks: each catches everything, an exception must not reach the executor -------
     def _on_markers(self, msg, info):
-        stream, n_markers = self._stream, self._model.n_markers
-        stream.stats.sequence(info.get('publication_sequence_number'))
-        self._publish(stream.push_message(msg, lambda m: (
-            stamp_to_sec(m.header.stamp), markers_from_cloud(m, n_markers)), msg.header))
+        stream = self._stream
+        try:
+            n_markers = self._model.n_markers
+            stream.stats.sequence(info.get('publication_sequence_number'))
+            step = stream.push_message(msg, lambda m: (
+                stamp_to_sec(m.header.stamp), markers_from_cloud(m, n_markers)), msg.header)
+        except Exception as exc:   # the stream catches its own; this is a bug around it
+            step = stream.refuse('internal_error', repr(exc), getattr(msg, 'header', None))
+        self._publish(step)
 
     def _collect(self):
-        self._publish(self._stream.collect())
+        try:
+            step = self._stream.collect()
+        except Exception as exc:
+            self._internal('collecting held frames', exc)
+            return
+        self._publish(step)
 
     def _publish(self, step):
         """Log a step's drops; publish its estimates with their input's header (the tag)."""
         for drop in step.drops:
-            self._drop(drop)
-        pub, model = self._pub, self._stream.pipeline.model
+            try:
+                self._drop(drop)
+            except Exception as exc:
+                self._internal('logging a dropped frame', exc)
         for item in step.outputs:
-            est, header = item.estimate, item.estimate.tag
-            pub['consistent/markers'].publish(cloud_from_points(est.points, header,
-                                                                status=est.point_status))
-            pub['consistent/velocities'].publish(cloud_from_points(est.point_velocities,
-                                                                   header))
-            pub['consistent/accelerations'].publish(
-                cloud_from_points(est.point_accelerations, header))
-            pub['joint_states'].publish(joint_state_from_estimate(est, model, header))
-            pub['consistent/coordinates'].publish(trajectory_from_estimate(est, model, header))
+            try:
+                messages = self._messages(item.estimate)   # all first: a frame goes out whole
+                for name, message in messages:
+                    self._pub[name].publish(message)
+            except Exception as exc:   # counted as the frame's drop, published or not
+                self._stream.stats.dropped['internal_error'] += 1
+                self._internal('publishing a frame', exc)
+
+    def _messages(self, est):
+        """The output messages of one estimate, (topic, message), stamped with its tag."""
+        header, model = est.tag, self._stream.pipeline.model
+        return [('consistent/markers',
+                 cloud_from_points(est.points, header, status=est.point_status)),
+                ('consistent/velocities', cloud_from_points(est.point_velocities, header)),
+                ('consistent/accelerations', cloud_from_points(est.point_accelerations, header)),
+                ('joint_states', joint_state_from_estimate(est, model, header)),
+                ('consistent/coordinates', trajectory_from_estimate(est, model, header))]
 
     def _drop(self, drop):
         """Log a dropped frame: a warning per reason at most once a second."""
         reason, stamp = drop.reason, getattr(drop.tag, 'stamp', None)
         if reason == 'internal_error':
-            self.get_logger().error(f'internal error: {drop.message}')
-        logger = self._warn.setdefault(reason, rclpy.logging.get_logger(self.get_logger().name))
+            self._internal('frame', drop.message)
         where = '' if stamp is None else f' {stamp.sec}.{stamp.nanosec:09d}'
-        logger.warning(f'dropped frame{where} ({reason}): {drop.message}',
-                       throttle_duration_sec=1.0)
+        self._log(reason).warning(f'dropped frame{where} ({reason}): {drop.message}',
+                                  throttle_duration_sec=1.0)
+
+    def _internal(self, where, exc):
+        """An internal error: kept for /diagnostics, logged at most once a second per kind."""
+        self._fault = _clip(f'{where}: {exc if isinstance(exc, str) else repr(exc)}')
+        self._log('internal ' + where).error(f'internal error: {self._fault}',
+                                             throttle_duration_sec=1.0)
+
+    def _log(self, kind):
+        """A logger of the node's name per kind: rclpy throttles per logger and call site."""
+        return self._warn.setdefault(kind, rclpy.logging.get_logger(self.get_logger().name))
+
+    def _diagnostics_timer(self, period):
+        """The /diagnostics timer of a period, and the ticks after which an idle one publishes."""
+        tick = max(period, MIN_TICK)
+        return self.create_timer(tick, self._diagnose), max(1, math.ceil(IDLE / tick - 1e-9))
 
     def _diagnose(self):
-        self._pub['/diagnostics'].publish(diagnostics_from_stats(
-            self._stream.diagnostics(), self.get_clock().now().to_msg(),
-            self.get_fully_qualified_name(), self._sub.topic_name))
+        """Publish /diagnostics (after frames, or when idle long enough; see MIN_TICK)."""
+        try:
+            received, self._idle = self._stream.frames_in, self._idle + 1
+            if received == self._diag_received and self._idle < self._idle_ticks:
+                return
+            self._diag_received, self._idle = received, 0
+            stats = self._stream.diagnostics()
+            if self._fault is not None:
+                stats['internal_error.last'] = self._fault
+            self._pub['/diagnostics'].publish(diagnostics_from_stats(
+                stats, self.get_clock().now().to_msg(), self.get_fully_qualified_name(),
+                self._sub.topic_name))
+        except Exception as exc:
+            self._internal('diagnostics', exc)
 
     def _on_set_parameters(self, parameters):
         changes = {p.name: p.value for p in parameters if p.name in SPEC}
         if not changes:
             return SetParametersResult(successful=True)
+        timer = None
         try:
             params = self._params.replace(changes)
             model = self._model if params['model'] == self._params['model'] else \
-                load_model(params.model_path())
+                _load_model(params.model_path())
             pipeline = Pipeline(model, params, background_tuning=True)
             pipeline.warm_up()
-        except KcError as exc:
-            self.get_logger().warning(f'rejected parameters {changes}: {exc}')
-            return SetParametersResult(successful=False, reason=str(exc))
-        if params['diagnostics_period'] != self._params['diagnostics_period']:
+            if params['diagnostics_period'] != self._params['diagnostics_period']:
+                timer = self._diagnostics_timer(params['diagnostics_period'])   # the last step
+        except Exception as exc:   # a KcError says why; anything else is refused as well
+            reason = str(exc) if isinstance(exc, KcError) else \
+                f'{", ".join(changes)}: cannot be applied ({exc!r})'
+            reason = _clip(reason, 1000)
+            self._log('set_parameters').warning(
+                f'rejected parameters {short_repr(changes, 300)}: {reason}')
+            return SetParametersResult(successful=False, reason=reason)
+        if timer is not None:
             self.destroy_timer(self._timer)
-            self._timer = self.create_timer(params['diagnostics_period'], self._diagnose)
+            self._timer, self._idle_ticks = timer
         self._params, self._model = params, model
         self._stream.restart(pipeline)
-        self.get_logger().info(f'parameters changed: {changes}; stream state reset')
+        self.get_logger().info(f'parameters changed: {short_repr(changes, 300)}; '
+                               f'stream state reset')
         return SetParametersResult(successful=True)
+
+
+def _load_model(path):
+    """`load_model`, any exception of it a ModelError naming the file (the file is bad)."""
+    try:
+        return load_model(path)
+    except KcError:
+        raise
+    except Exception as exc:   # a case the model validation does not foresee
+        raise ModelError(f'{path}: not a valid model file ({exc!r})') from exc
+
+
+def _clip(text, limit=500):
+    """A message on one line of at most `limit` characters (a value in it can be huge)."""
+    text = ' '.join(str(text).split())
+    return text if len(text) <= limit else f'{text[:limit - 3]}...'
 
 
 def main(argv=None):
     """
-    Run the node until Ctrl-C or SIGTERM; return the exit status (0, or 2: bad parameters).
+    Run the node until Ctrl-C or SIGTERM; return the exit status.
+
+    0 after Ctrl-C or SIGTERM; 2 for invalid parameters, model or command line; 1 for a
+    failure of the node itself. A failure prints one line, ``kc_node: not starting: ...``
+    (``kc_node: stopped: ...`` once running), and the traceback too with ``--debug``
+    before ``--ros-args`` or the environment variable ``KC_DEBUG=1``.
 
     Parameters
     ----------
@@ -182,36 +276,53 @@ def main(argv=None):
 
     """
     argv = sys.argv if argv is None else list(argv)
-    log = rclpy.logging.get_logger('kc_node')
+    at = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    own, ros = argv[1:at], argv[at:]
+    debug = '--debug' in own or os.environ.get('KC_DEBUG', '') not in ('', '0')
+    if '-h' in own or '--help' in own:
+        print(f'{USAGE}\n(parameters: config/kc_node.yaml, DESIGN.md)')
+        return 0
+    unknown = [a for a in own if a != '--debug']
+    if unknown:
+        return _fail(f'unknown argument {short_repr(unknown[0])} ({USAGE})', None, debug, 2)
     try:   # rclpy's SIGINT and SIGTERM handlers shut the context down: spin ends, we clean up
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.ALL)
-    except Exception as exc:   # a bad --params-file
-        log.error(f'not starting: {exc}')
-        return 2
-    node = None
+    except Exception as exc:   # a bad --ros-args or --params-file (rcl's own parser)
+        return _fail(exc, exc, debug, 2)
+    node, running = None, False
     try:
-        ros = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
         files = [v for a, v in zip(ros, ros[1:]) if a == '--params-file']
+        for path in files:   # rcl read them; the bounds of every kc_ros YAML file apply too
+            load_yaml_file(path, ParamError, 'parameters file')
         node = KcNode(params_dir=Path(files[-1]).resolve().parent if files else None)
         # Everything built so far (modules, kernels, the model) lives for the whole run:
         # keep it out of the collector's generations, whose full passes over it would
         # otherwise pause the stream for tens of milliseconds now and then.
         gc.collect()
         gc.freeze()
+        running = True
         rclpy.spin(node)
     except KcError as exc:
-        log.error(f'not starting: {exc}')
-        return 2
+        return _fail(exc, exc, debug, 2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:
+    except Exception as exc:
         if rclpy.ok():   # else a signal came while the node was being built
-            raise
+            return _fail(f'{type(exc).__name__}: {exc}', exc, debug, 1, running)
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _fail(message, exc, debug, status, running=False):
+    """Print the one line of a failure (and the traceback with --debug); return `status`."""
+    if debug and exc is not None:
+        traceback.print_exception(exc)
+    print(f'kc_node: {"stopped" if running else "not starting"}: {_clip(message, 2000)}',
+          file=sys.stderr)
+    return status
 
 
 if __name__ == '__main__':

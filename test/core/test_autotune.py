@@ -185,8 +185,8 @@ def test_auto_is_refused_elsewhere(name):
 def test_tuning_frames_must_be_at_least_thirty(low):
     assert params({'tuning.frames': 30})['tuning.frames'] == 30
     assert params()['tuning.frames'] == 100
-    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer >= 30, '
-                                                   f'got {low}')):
+    with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer in '
+                                                   f'[30, 100000], got {low}')):
         params({'tuning.frames': low})
     with pytest.raises(ParamError, match=re.escape('tuning.frames: must be an integer')):
         params({'tuning.frames': 30.5})
@@ -195,7 +195,7 @@ def test_tuning_frames_must_be_at_least_thirty(low):
 @pytest.mark.parametrize('value', [-1, -5, 2.5])
 def test_lag_frames_must_be_a_non_negative_integer(value):
     with pytest.raises(ParamError, match=re.escape('smoother.lag_frames: must be an integer '
-                                                   f'>= 0, got {value!r}')):
+                                                   f'in [0, 1000], got {value!r}')):
         params({'smoother.lag_frames': value})
     assert params({'smoother.lag_frames': 0})['smoother.lag_frames'] == 0
     assert params({'smoother.lag_frames': 5.0})['smoother.lag_frames'] == 5
@@ -204,8 +204,8 @@ def test_lag_frames_must_be_a_non_negative_integer(value):
 @pytest.mark.parametrize('name', ['kalman.measurement_noise', 'kalman.process_noise'])
 @pytest.mark.parametrize('value', [0, 0.0, -0.1])
 def test_kalman_noises_must_be_positive(name, value):
-    with pytest.raises(ParamError, match=re.escape(f"{name}: must be > 0 or 'auto', "
-                                                   f'got {float(value)!r}')):
+    with pytest.raises(ParamError, match=re.escape(f"{name}: must be in (0, ") + r'.*'
+                       + re.escape(f"] or 'auto', got {float(value)!r}")):
         params({name: value})
     assert params({name: 1e-6})[name] == 1e-6
 

@@ -9,19 +9,23 @@ import re
 
 import numpy as np
 import pytest
-import yaml
 
 from kc_ros.core import params
 from kc_ros.core.errors import ParamError
-from kc_ros.core.params import AUTO, MIN_TUNING_FRAMES, PARAMS, SPEC, TABLE, validate
+from kc_ros.core.params import (AUTO, MIN_CUTOFF_HZ, MIN_TUNING_FRAMES, PARAMS, SPEC, TABLE,
+                                validate)
+from kc_ros.core.yaml_files import load_yaml_file
 from kc_ros.ros.conversions import descriptor_range_text, descriptors
 
 PARAMS_FILE = Path(__file__).resolve().parents[2] / 'config' / 'kc_node.yaml'
 NUMBERS = [p for p in TABLE if p.type is not str]
 BOUNDED = [p for p in NUMBERS if p.low is not None or p.high is not None]
-# Where gamma and beta are used (cutoff_hz 0): their ranges are the stability region's
-# bounds, beta's at gamma = 1/2.
-CONTEXT = {'smoother.beta': {'smoother.gamma': 0.5}}
+# Where gamma and beta are used (cutoff_hz 0): their lower bounds are the stability region's,
+# beta's at gamma = 1/2; gamma's upper bound is stable with beta at its upper bound.
+CONTEXT = {'smoother.beta': {'smoother.gamma': 0.5}, 'smoother.gamma': {'smoother.beta': 1e12}}
+# The first value above a lower bound that validate accepts, where it is not the bound's
+# neighbour: a cut-off is 0 (gamma and beta) or at least MIN_CUTOFF_HZ.
+FIRST_ABOVE = {'smoother.cutoff_hz': MIN_CUTOFF_HZ}
 
 
 def accepts(name, value):
@@ -73,8 +77,9 @@ def test_defaults_are_valid():
 
 
 @pytest.mark.parametrize('p, text', [
-    (PARAMS['smoother.damping'], 'in (0, 1]'), (PARAMS['projection.penalty'], '> 0'),
-    (PARAMS['tuning.frames'], 'an integer >= 30'), (PARAMS['smoother.gamma'], '>= 0.5'),
+    (PARAMS['smoother.damping'], 'in (0, 1]'), (PARAMS['projection.penalty'], 'in (0, 1e12]'),
+    (PARAMS['tuning.frames'], 'an integer in [30, 100000]'),
+    (PARAMS['smoother.gamma'], 'in [0.5, 1e6]'), (PARAMS['diagnostics_period'], 'in [1e-6, 3600]'),
     (PARAMS['method'], 'one of kcp, kc, raw, ekf'), (PARAMS['model'], 'a non-empty string')])
 def test_range_texts(p, text):
     assert p.range_text() == text
@@ -89,7 +94,60 @@ def test_validate_checks_each_bound(p):
             continue
         assert accepts(p.name, bound) != is_open, (p.name, bound)
         assert not accepts(p.name, outside(bound, direction)), (p.name, bound)
-        assert accepts(p.name, outside(bound, -direction)), (p.name, bound)
+        inside = FIRST_ABOVE.get(p.name) if direction < 0 else None
+        assert accepts(p.name, inside or outside(bound, -direction)), (p.name, bound)
+
+
+def test_every_number_is_bounded_on_both_sides():
+    """No integer, time or other number is unbounded: 2**62 iterations would hang a frame."""
+    for p in NUMBERS:
+        assert p.low is not None and p.high is not None, p.name
+        assert p.high <= (1e12 if p.type is float else 10**6), p.name
+
+
+def test_a_cutoff_is_zero_or_at_least_the_minimum():
+    for value in (0.0, MIN_CUTOFF_HZ, 5.0):
+        assert accepts('smoother.cutoff_hz', value)
+    for value in (1e-300, 5e-324, MIN_CUTOFF_HZ / 2):
+        assert f'else >= {MIN_CUTOFF_HZ:g}' in refusal('smoother.cutoff_hz', value)
+
+
+def test_unused_gamma_and_beta_are_held_to_their_upper_bounds():
+    """With a cut-off, gamma and beta are unused: their stability is not checked, their size is."""
+    with_cutoff = {'smoother.cutoff_hz': 5.0}
+    validate({**with_cutoff, 'smoother.gamma': 0.1, 'smoother.beta': 0.0})
+    for name, value in (('smoother.gamma', 1.0e200), ('smoother.beta', 1.0e300)):
+        with pytest.raises(ParamError, match=re.escape(f'{name}: must be in [')):
+            validate({**with_cutoff, name: value})
+        with pytest.raises(ParamError, match=re.escape(f'{name}: ')):
+            validate({name: value})   # used: no OverflowError from (1/2 + gamma)^2
+
+
+HOSTILE = [1e308, -1e308, math.inf, -math.inf, math.nan, 2**62, -2**62, 10**400, True, False,
+           '1e3', 'x' * 100000, None, [1.0], {'a': 1.0}, b'1', 1j]
+
+
+@pytest.mark.parametrize('p', NUMBERS, ids=lambda p: p.name)
+def test_hostile_values_are_refused_with_the_name(p):
+    for value in HOSTILE:
+        try:
+            out = validate({**CONTEXT.get(p.name, {}), p.name: value})
+        except ParamError as exc:
+            message = str(exc)
+            assert message.startswith(f'<parameters>: {p.name}: ') or (
+                p.name in ('smoother.gamma', 'smoother.beta') and 'stability' in message), \
+                (p.name, value, message)
+            assert len(message) < 400, (p.name, message[:80])   # a huge value is cut short
+        else:
+            raise AssertionError(f'{p.name} accepted {value!r:.40}: {out[p.name]!r:.40}')
+
+
+@pytest.mark.parametrize('name', [p.name for p in TABLE if p.type is str])
+def test_hostile_strings_are_refused_with_the_name(name):
+    for value in ('', None, 5, True, ['kcp'], 'x' * 100000):
+        message = refusal(name, value) if name != 'model' or value != 'x' * 100000 else None
+        if message is not None:
+            assert message.startswith(f'<parameters>: {name}: ') and len(message) < 400
 
 
 @pytest.mark.parametrize('p', [p for p in BOUNDED if not p.condition], ids=lambda p: p.name)
@@ -186,16 +244,16 @@ def test_descriptor_ranges_never_stricter_than_validate(p):
 
 def test_start_up_refusals_say_the_descriptor_range():
     descs = descriptors()
-    assert descriptor_range_text(descs['projection.penalty']) == '>= 0.0'
+    assert descriptor_range_text(descs['projection.penalty']) == 'in [0.0, 1000000000000.0]'
     assert descriptor_range_text(descs['smoother.damping']) == 'in [0.0, 1.0]'
-    assert descriptor_range_text(descs['tuning.frames']) == f'>= {MIN_TUNING_FRAMES}'
+    assert descriptor_range_text(descs['tuning.frames']) == f'in [{MIN_TUNING_FRAMES}, 100000]'
     assert descriptor_range_text(descs['model']) == ''
 
 
 # -- the documented parameters file ---------------------------------------------------------
 def test_parameters_file_holds_the_table_at_its_defaults():
-    data = yaml.load(PARAMS_FILE.read_text(), Loader=params._Loader)
-    flat = params._flatten(data['kc_node']['ros__parameters'], str(PARAMS_FILE))
+    data = load_yaml_file(PARAMS_FILE, ParamError)
+    flat = params._flatten(data['/**']['ros__parameters'], str(PARAMS_FILE))
     assert list(sorted(flat)) == sorted(PARAMS)
     for p in TABLE:
         assert flat[p.name] == p.default and type(flat[p.name]) is type(p.default), p.name

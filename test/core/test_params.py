@@ -3,11 +3,12 @@
 from pathlib import Path
 import re
 
+from hypothesis import given, settings, strategies as st
 import pytest
 import yaml
 
 from kc_ros import config_path, load_params, ParamError
-from kc_ros.core.params import _flatten, SPEC, validate
+from kc_ros.core.params import _flatten, parse_override, SPEC, validate
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config'
 
@@ -27,9 +28,16 @@ FLAT = {'model': 'fourbar.yaml', 'method': 'kc', 'smoother.gamma': 2.0, 'smoothe
         'input.max_distance': 0.0, 'input.max_stamp_jump': 1.0, 'input.stamp_jump_frames': 10}
 
 
+class _Dumper(yaml.SafeDumper):
+    """Writes a shared object out each time (the reader refuses anchors and aliases, as ROS)."""
+
+    def ignore_aliases(self, data):
+        return True
+
+
 def write(tmp_path, data, name='kc_node.yaml'):
     path = tmp_path / name
-    path.write_text(data if isinstance(data, str) else yaml.safe_dump(data))
+    path.write_text(data if isinstance(data, str) else yaml.dump(data, Dumper=_Dumper))
     return path
 
 
@@ -56,7 +64,7 @@ def test_shipped_parameters_file():
     p = load_params(path)
     assert p.source == str(path)
     assert p.base_dir == CONFIG
-    expected = _flatten(yaml.safe_load(path.read_text())['kc_node']['ros__parameters'], '')
+    expected = _flatten(yaml.safe_load(path.read_text())['/**']['ros__parameters'], '')
     assert set(expected) <= set(SPEC)
     for name, value in expected.items():
         assert p[name] == value, name
@@ -140,7 +148,8 @@ def test_replace_validates_and_keeps_the_source(tmp_path):
     q = p.replace({'smoother.damping': 0.9})
     assert q['smoother.damping'] == 0.9 and p['smoother.damping'] == 0.5
     assert q.source == p.source and q.base_dir == p.base_dir
-    with pytest.raises(ParamError, match=re.escape(f'{path}: projection.penalty: must be > 0')):
+    with pytest.raises(ParamError,
+                       match=re.escape(f'{path}: projection.penalty: must be in (0, 1e12]')):
         p.replace({'projection.penalty': -1.0})
 
 
@@ -173,33 +182,35 @@ BAD = [
     ({'smoother.gamma': float('nan')}, r'smoother\.gamma: must be a finite number, got nan'),
     ({'smoother.beta': float('inf')}, r'smoother\.beta: must be a finite number, got inf'),
     ({'smoother.gamma': '3.5'}, r"smoother\.gamma: must be a finite number, got '3\.5'"),
-    ({'smoother.cutoff_hz': -1.0}, r'smoother\.cutoff_hz: must be >= 0 \(0 = use gamma and '
-                                   r"beta\) or 'auto', got -1\.0"),
+    ({'smoother.cutoff_hz': -1.0}, r'smoother\.cutoff_hz: must be in \[0, 100000\] \(0 = use '
+                                   r"gamma and beta; else >= 0\.01\) or 'auto', got -1\.0"),
     ({'smoother.damping': 1.5}, r'smoother\.damping: must be in \(0, 1\], got 1\.5'),
     ({'smoother.damping': 0.0}, r'smoother\.damping: must be in \(0, 1\], got 0\.0'),
     ({'smoother.damping': 1.5, 'smoother.cutoff_hz': 5.0},
      r'smoother\.damping: must be in \(0, 1\] \(above 1'),
-    ({'smoother.max_gap': 0.0}, r'smoother\.max_gap: must be > 0, got 0\.0'),
-    ({'projection.penalty': -1.0}, r'projection\.penalty: must be > 0, got -1\.0'),
-    ({'projection.penalty': 0}, r'projection\.penalty: must be > 0, got 0\.0'),
+    ({'smoother.max_gap': 0.0}, r'smoother\.max_gap: must be in \(0, 3600\], got 0\.0'),
+    ({'projection.penalty': -1.0}, r'projection\.penalty: must be in \(0, 1e12\], got -1\.0'),
+    ({'projection.penalty': 0}, r'projection\.penalty: must be in \(0, 1e12\], got 0\.0'),
     ({'projection.penalty': True}, r'projection\.penalty: must be a finite number, got True'),
     ({'projection.penalty': '1e6'}, r"projection\.penalty: must be a finite number, got '1e6'"),
-    ({'projection.tolerance': -1e-10}, r'projection\.tolerance: must be > 0, got -1e-10'),
-    ({'projection.tolerance': 0.0}, r'projection\.tolerance: must be > 0, got 0\.0'),
-    ({'projection.max_iterations': 0}, r'projection\.max_iterations: must be an integer >= 1, '
-                                       r'got 0'),
-    ({'projection.max_iterations': 2.5}, r'projection\.max_iterations: must be an integer >= 1, '
-                                         r'got 2\.5'),
+    ({'projection.tolerance': -1e-10}, r'projection\.tolerance: must be in \(0, 1\], got -1e-10'),
+    ({'projection.tolerance': 0.0}, r'projection\.tolerance: must be in \(0, 1\], got 0\.0'),
+    ({'projection.max_iterations': 0}, r'projection\.max_iterations: must be an integer in '
+                                       r'\[1, 1000\], got 0'),
+    ({'projection.max_iterations': 2.5}, r'projection\.max_iterations: must be an integer in '
+                                         r'\[1, 1000\], got 2\.5'),
     ({'projection.max_iterations': -3}, r'projection\.max_iterations: must be an integer'),
     ({'projection.max_iterations': True}, r'projection\.max_iterations: must be a finite '
                                           r'number, got True'),
     ({'projection.max_iterations': 'ten'}, r'projection\.max_iterations: must be a finite '
                                            r"number, got 'ten'"),
-    ({'qos_depth': 0}, r'qos_depth: must be an integer >= 1, got 0'),
-    ({'tuning.frames': 20}, r'tuning\.frames: must be an integer >= 30, got 20'),
-    ({'kalman.process_noise': 0.0}, r"kalman\.process_noise: must be > 0 or 'auto', got 0\.0"),
-    ({'outliers.threshold': -0.1}, r'outliers\.threshold: must be >= 0 \(0 = off\), got -0\.1'),
-    ({'diagnostics_period': -1.0}, r'diagnostics_period: must be > 0, got -1\.0'),
+    ({'qos_depth': 0}, r'qos_depth: must be an integer in \[1, 10000\], got 0'),
+    ({'tuning.frames': 20}, r'tuning\.frames: must be an integer in \[30, 100000\], got 20'),
+    ({'kalman.process_noise': 0.0}, r"kalman\.process_noise: must be in \(0, 1e9\] or 'auto', "
+                                    r"got 0\.0"),
+    ({'outliers.threshold': -0.1}, r'outliers\.threshold: must be in \[0, 1e6\] \(0 = off\), '
+                                   r'got -0\.1'),
+    ({'diagnostics_period': -1.0}, r'diagnostics_period: must be in \[1e-6, 3600\], got -1\.0'),
     ({'smoother.damping': False}, r'smoother\.damping: must be a finite number, got False'),
 ]
 
@@ -280,3 +291,111 @@ def test_config_path():
     assert config_path('kc_node.yaml') == CONFIG / 'kc_node.yaml'
     with pytest.raises(ParamError, match=re.escape("config file: 'absent.yaml' not found")):
         config_path('absent.yaml')
+
+
+# -- hostile files and values: only ParamError escapes --------------------------------------
+def _deep(levels):
+    return 'kc_node:\n  ros__parameters:\n    smoother: ' + '{a: ' * levels + '1' + '}' * levels
+
+
+HOSTILE_FILES = {   # name: (file content, message after the path)
+    'ros__parameters_a_list': ('kc_node:\n  ros__parameters:\n    - model\n',
+                               "kc_node: ros__parameters must be a mapping of names to values, "
+                               "got ['model']"),
+    'mixed_key_types': ('kc_node:\n  ros__parameters:\n    1: 2\n    model: fourbar.yaml\n',
+                        'line 3, column 5: mapping key 1 (int) is not a string'),
+    'deep': (_deep(2000), 'line 3, column '),
+    'alias': ('kc_node:\n  ros__parameters: &p {method: kc}\nother: *p\n',
+              'line 2, column 20: anchors and aliases are not supported (&p)'),
+    'not_utf8': (b'kc_node:\n  ros__parameters:\n    model: caf\xe9.yaml\n',
+                 'not UTF-8 text (line 3: byte 0xe9'),
+    'duplicate': ('kc_node:\n  ros__parameters:\n    method: kc\n    method: raw\n',
+                  "line 4, column 5: duplicate key 'method'"),
+    'a_number': ('3.5\n', 'a parameters file must be a mapping, got a float'),
+}
+
+
+@pytest.mark.parametrize('case', list(HOSTILE_FILES))
+def test_hostile_parameters_files_refused(tmp_path, case):
+    content, message = HOSTILE_FILES[case]
+    path = tmp_path / 'kc_node.yaml'
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(ParamError, match='^' + re.escape(f'{path}: ') + '.*'
+                       + re.escape(message)):
+        load_params(path)
+
+
+def test_a_folder_or_a_huge_file_is_refused(tmp_path):
+    with pytest.raises(ParamError, match=re.escape(
+            f'{tmp_path}: cannot read parameters file (is a directory)')):
+        load_params(tmp_path)
+    path = write(tmp_path, 'kc_node:\n  ros__parameters: {}\n' + '#' * (2 << 20) + '\n')
+    with pytest.raises(ParamError, match=re.escape(f'{path}: parameters file is too large')):
+        load_params(path)
+
+
+def test_hostile_overrides_in_code():
+    cyclic = {}
+    cyclic['smoother'] = cyclic
+    for overrides, message in (({1: 2, 'method': 'kc'}, "unknown parameter '1'"),
+                               ({'smoother': ['gamma']}, "unknown parameter 'smoother'"),
+                               ({'smoother': {1.5: 2.0}}, "unknown parameter 'smoother.1.5'"),
+                               (cyclic, 'nested deeper than 32 levels'),
+                               (['method', 'kc'], 'parameters must be a mapping')):
+        with pytest.raises(ParamError, match=re.escape(message)):
+            load_params(None, overrides=overrides)
+
+
+def test_hostile_override_texts():
+    assert parse_override('smoother.gamma:=1e3') == ('smoother.gamma', 1000.0)
+    for text, message in (('a:=&x [*x]', 'anchors and aliases are not supported'),
+                          ('a:=[1, 2', 'not valid YAML'), ('a:=' + '[' * 100, 'nested deeper'),
+                          ('a', 'expected NAME:=VALUE')):
+        with pytest.raises(ParamError, match=re.escape(message)):
+            parse_override(text)
+
+
+@pytest.mark.parametrize('name', ['x' * 100000, 'a\0b.yaml', '~no_such_user_kc/x.yaml'])
+def test_unusable_model_paths_refused(name):
+    with pytest.raises(ParamError, match='^model: ') as info:
+        load_params(None, overrides={'model': name}).model_path()
+    assert len(str(info.value)) < 1000
+
+
+_NAMES = st.sampled_from(sorted(SPEC)) | st.text(max_size=8)
+_PLAIN = st.one_of(   # what a YAML file can hold
+    st.none(), st.booleans(), st.integers(), st.integers(min_value=-2**70, max_value=2**70),
+    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=20),
+    st.sampled_from(['auto', 'kcp', 'ekf', 'fourbar.yaml', '1e3', '']),
+    st.lists(st.floats(), max_size=3))
+_VALUES = _PLAIN | st.binary(max_size=4) | st.complex_numbers(max_magnitude=2)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.dictionaries(_NAMES, _VALUES, max_size=6))
+def test_only_param_errors_escape_validate(values):
+    try:
+        out = validate(values)
+    except ParamError as exc:
+        assert str(exc).startswith('<parameters>: ') and len(str(exc)) < 2000
+    else:
+        assert set(out) == set(SPEC)
+
+
+@pytest.fixture(scope='module')
+def fuzz_file(tmp_path_factory):
+    return tmp_path_factory.mktemp('fuzz') / 'kc_node.yaml'
+
+
+@settings(max_examples=200, deadline=None)
+@given(section=st.dictionaries(_NAMES, st.recursive(
+           _PLAIN, lambda inner: st.lists(inner, max_size=3)
+           | st.dictionaries(_NAMES, inner, max_size=3), max_leaves=8), max_size=5),
+       node=st.sampled_from(['kc_node', '/**', 'other', None]))
+def test_only_param_errors_escape_load_params(fuzz_file, section, node):
+    data = section if node is None else {node: {'ros__parameters': section}}
+    fuzz_file.write_text(yaml.dump(data, Dumper=_Dumper, allow_unicode=True))
+    try:
+        load_params(fuzz_file)
+    except ParamError as exc:
+        assert str(exc).startswith(f'{fuzz_file}: ') and '\n' not in str(exc)

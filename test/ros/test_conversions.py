@@ -302,6 +302,10 @@ def test_stamps_exact(ns):
     assert 0 <= stamp.nanosec < 10**9
     assert stamp.sec * 10**9 + stamp.nanosec == ns
     assert stamp_to_ns(stamp) == ns
+    if ns < 0:      # no capture time: refused (test/ros/test_cloud_fuzz.py)
+        with pytest.raises(FrameError, match='not a capture time'):
+            stamp_to_sec(stamp)
+        return
     assert stamp_to_sec(stamp) == pytest.approx(ns / 1e9, rel=1e-15, abs=1e-9)
 
 

@@ -402,7 +402,8 @@ def test_stream_matches_offline_pipeline(shared, trial, dtype):
 
 def test_gap_restarts_smoother(shared, trial):
     start = stream_start(200)
-    frames = clouds(trial[:30], start) + clouds(trial[30:60], start + 130 * DT_NS)  # 1 s gap
+    # a 0.5 s gap: beyond smoother.max_gap (0.2 s), within input.max_stamp_jump (1 s)
+    frames = clouds(trial[:30], start) + clouds(trial[30:60], start + 80 * DT_NS)
     before, after = stream_and_diagnose(shared, frames)
     # the first frame of the stream and the frame after the gap
     assert after['smoother_restarts'] - before['smoother_restarts'] == 2
@@ -536,7 +537,7 @@ def test_parameters_declared_with_descriptors(shared):
         assert d.description == SPEC[d.name][1]
     by_name = {d.name: d for d in descriptors}
     gamma = by_name['smoother.gamma'].floating_point_range[0]
-    assert (gamma.from_value, gamma.to_value) == (0.5, float('inf'))
+    assert (gamma.from_value, gamma.to_value) == (0.5, 1e6)
     assert by_name['qos_depth'].integer_range[0].from_value == 1
     assert by_name['qos_depth'].read_only and not by_name['smoother.gamma'].read_only
 
@@ -644,7 +645,7 @@ def test_auto_cutoff_over_dds(shared, trial):
 @pytest.mark.parametrize('name, value, says', [
     ('smoother.beta', 1.0, 'smoother.beta: 1.0 is outside the stability region'),
     ('smoother.gamma', 0.3, 'smoother.gamma out of range'),
-    ('projection.penalty', 0.0, 'projection.penalty: must be > 0'),
+    ('projection.penalty', 0.0, 'projection.penalty: must be in (0, 1e12]'),
     ('method', 'fast', 'method: must be one of'),
     ('model', 'missing.yaml', "'missing.yaml' not found"),
     ('smoother.max_gap', 1, 'Wrong parameter type'),
@@ -664,7 +665,7 @@ def test_set_parameters_rejected(shared, trial, name, value, says):
 
 @pytest.mark.parametrize('override, says', [
     ('smoother.beta:=1.0', 'smoother.beta: 1.0 is outside the stability region'),
-    ('projection.penalty:=-1.0', 'projection.penalty: must be >= 0.0, got -1.0'),
+    ('projection.penalty:=-1.0', 'projection.penalty: must be in (0, 1e12], got -1.0'),
     ('qos_depth:=2.5', 'qos_depth: must be of type int, got 2.5'),
     ('smoother.gama:=1.0', "unknown parameter 'smoother.gama'"),
     ('model:=missing.yaml', "model: 'missing.yaml' not found"),
@@ -695,7 +696,7 @@ def test_parameters_file_documents_every_parameter():
     """config/kc_node.yaml: every parameter of SPEC at its default, each with a comment."""
     assert load_params(PARAMS_FILE).as_dict() == {k: v[0] for k, v in SPEC.items()}
     lines = PARAMS_FILE.read_text().splitlines()
-    section = yaml.safe_load(PARAMS_FILE.read_text())['kc_node']['ros__parameters']
+    section = yaml.safe_load(PARAMS_FILE.read_text())['/**']['ros__parameters']
     leaves = [k for k, v in section.items() if not isinstance(v, dict)] + \
         [k for v in section.values() if isinstance(v, dict) for k in v]
     assert len(leaves) == len(SPEC)
@@ -733,7 +734,7 @@ def test_own_params_file_remap_and_sigterm(tmp_path):
     model = yaml.safe_load((ROOT / 'config' / 'fourbar.yaml').read_text())
     (tmp_path / 'subject2.yaml').write_text(yaml.safe_dump(dict(model, name='subject2')))
     params = yaml.safe_load(PARAMS_FILE.read_text())
-    params['kc_node']['ros__parameters'].update(model='subject2.yaml', diagnostics_period=0.2)
+    params['/**']['ros__parameters'].update(model='subject2.yaml', diagnostics_period=0.2)
     (tmp_path / 'own.yaml').write_text(yaml.safe_dump(params))
     domain = new_domain()
     proc = NodeProcess(tmp_path, domain, '-r', 'markers:=/mocap/subject2',
