@@ -671,7 +671,14 @@ def test_set_parameters_rejected(shared, trial, name, value, says):
     ('model:=missing.yaml', "model: 'missing.yaml' not found"),
 ])
 def test_invalid_parameters_refused_at_start(tmp_path, override, says):
-    proc = NodeProcess(tmp_path, new_domain(), '-p', override)
+    name, value = override.split(':=')
+    if name == 'qos_depth':
+        # rcl keeps a file's value when a later -p gives another type: put it in the file
+        params = tmp_path / 'bad.yaml'
+        params.write_text(f'/**:\n  ros__parameters:\n    {name}: {value}\n')
+        proc = NodeProcess(tmp_path, new_domain(), params_file=params)
+    else:
+        proc = NodeProcess(tmp_path, new_domain(), '-p', override)
     try:
         assert proc.wait() == 2
     finally:
