@@ -10,6 +10,7 @@ calibrates the model.
 
 from dataclasses import dataclass, replace
 import math
+import numbers
 import warnings
 
 import numpy as np
@@ -90,12 +91,15 @@ def required_frames(n_frames, min_frames=None, min_fraction=None):
                              f'min_fraction ({min_fraction}), not both')
         warnings.warn('calibrate(min_fraction=...) is deprecated; use min_frames, a number '
                       'of frames', DeprecationWarning, stacklevel=3)
-        if not 0.0 < float(min_fraction) <= 1.0:
+        if not isinstance(min_fraction, numbers.Real) or not 0.0 < float(min_fraction) <= 1.0:
             raise ModelError(f'calibrate: min_fraction must be in (0, 1], got {min_fraction}')
         return max(1, math.ceil(float(min_fraction) * n_frames - 1e-9))
     if min_frames is None:
         return max(1, min(DEFAULT_MIN_FRAMES, math.ceil(n_frames / 2)))
-    if isinstance(min_frames, bool) or int(min_frames) != min_frames or min_frames < 1:
+    whole = isinstance(min_frames, numbers.Integral) or (
+        isinstance(min_frames, numbers.Real) and math.isfinite(min_frames)
+        and min_frames == int(min_frames))
+    if isinstance(min_frames, (bool, np.bool_)) or not whole or min_frames < 1:
         raise ModelError(f'calibrate: min_frames must be a whole number >= 1, got '
                          f'{min_frames!r}')
     return int(min_frames)
@@ -113,7 +117,8 @@ def calibrate(model, markers, extra=None, min_frames=None, min_fraction=None,
     are not, in general, the distances of any rigid shape once a body has more
     than four points, and the projection could then never satisfy them. A link
     of open length, or a body seen whole in too few frames, takes the median of
-    its distance over the frames where both ends are seen.
+    its distance over the frames where both ends are seen. A body pair that is also a
+    link of known length keeps the link's length.
 
     Parameters
     ----------
@@ -145,14 +150,13 @@ def calibrate(model, markers, extra=None, min_frames=None, min_fraction=None,
     Raises
     ------
     ModelError
-        Bad data shape, bad options, or an open distance seen in fewer than the minimum
-        of frames (the message names the distance, its body, the count and the option).
+        Bad data (not numbers, wrong shape, infinite values; also of `extra`), bad
+        options, or an open distance seen in fewer than the minimum of frames (the
+        message names the distance, its body, the count and the option).
 
     """
-    markers = np.asarray(markers, float)
-    if markers.ndim != 3 or markers.shape[1] != model.n_markers:
-        raise ModelError(f'{model.source}: calibration data must have shape '
-                         f'(n_frames, {model.n_markers}, 3), got {markers.shape}')
+    markers = _frames_array(model, markers)
+    extra = _extra_markers(model, extra, len(markers))
     need = required_frames(len(markers), min_frames, min_fraction)
     P = point_table(model, markers, extra)
     lengths = model.lengths.copy()
@@ -182,6 +186,13 @@ def calibrate(model, markers, extra=None, min_frames=None, min_fraction=None,
                 raise ModelError(_refusal(model, names[ia], names[ib], src, ok, whole, need))
             lengths[k] = float(np.median(d[ok]))
         spread[k] = float(np.std(d[ok])) if ok.any() else math.nan
+    # A body pair that is also a link of known length takes that length: one pair, one
+    # length (a model file giving it two is refused when loaded).
+    given = {frozenset(map(int, p)): L for p, L in zip(model.pairs, model.lengths)
+             if np.isfinite(L)}
+    for k, p in enumerate(model.pairs):
+        if np.isnan(model.lengths[k]) and frozenset(map(int, p)) in given:
+            lengths[k] = given[frozenset(map(int, p))]
     calibrated = replace(model.with_lengths(lengths), shapes=shapes)
     if not return_usage:
         return calibrated, spread
@@ -192,6 +203,44 @@ def calibrate(model, markers, extra=None, min_frames=None, min_fraction=None,
                              (len(view), int(view[0]), int(view[-1])) if len(view) else
                              (0, None, None))
     return calibrated, spread, usage
+
+
+def _frames_array(model, markers):
+    """The calibration frames as float (n_frames, n_markers, 3 or dimension), or refuse."""
+    try:
+        markers = np.asarray(markers, float)
+    except (TypeError, ValueError):
+        raise ModelError(f'{model.source}: calibration data must be an array of numbers '
+                         f'(n_frames, {model.n_markers}, 3)') from None
+    if markers.ndim != 3 or markers.shape[1] != model.n_markers \
+            or markers.shape[2] not in (model.dimension, 3):
+        raise ModelError(f'{model.source}: calibration data must have shape '
+                         f'(n_frames, {model.n_markers}, 3), got {markers.shape}')
+    if np.isinf(markers).any():
+        raise ModelError(f'{model.source}: calibration data hold infinite values')
+    return markers
+
+
+def _extra_markers(model, extra, n_frames):
+    """The calibration markers as {name: (n_frames, 3 or dimension) float}, or refuse."""
+    if extra is None:
+        return None
+    if not isinstance(extra, dict):
+        raise ModelError(f'{model.source}: calibration markers must be a mapping name -> '
+                         f'(n_frames, 3) array, got {type(extra).__name__}')
+    out = {}
+    for name, values in extra.items():
+        try:
+            values = np.asarray(values, float)
+        except (TypeError, ValueError):
+            values = None
+        if values is None or values.shape not in ((n_frames, 3), (n_frames, model.dimension)) \
+                or np.isinf(values).any():
+            shape = None if values is None else values.shape
+            raise ModelError(f'{model.source}: calibration marker {name!r} must be finite '
+                             f'numbers of shape ({n_frames}, 3), got {shape}')
+        out[name] = values
+    return out
 
 
 def _refusal(model, a, b, source, ok, whole, need):

@@ -11,7 +11,9 @@ This module gathers the names of the modules that implement it:
 
 * `kc_ros.core.multibody`: the `Model` class;
 * `kc_ros.core.model_file`: reading and validating a model file (`load_model`,
-  `model_from_dict`) and writing one (`save_model`, `model_dict`);
+  `model_from_dict`) and writing one (`save_model`, `model_dict`), with the checks of
+  `kc_ros.core.model_checks` (structure, bounds, lengths that can be realised) and
+  `kc_ros.core.model_motion` (motion possible, determined by the markers, not singular);
 * `kc_ros.core.calibration`: the open lengths and body shapes from marker frames
   (`calibrate`);
 * `kc_ros.core.raw_points`: points and coordinates from raw markers (`point_table`,

@@ -2,11 +2,14 @@
 Model files: read and validate a model file into a `Model`, and write one back.
 
 The schema is that of DESIGN.md, Model file. Every problem is a `ModelError` whose
-message names the file, the key and the problem. The ``calibration`` section holds
-the distances and body shapes found by `kc_ros.core.calibration.calibrate`;
-`save_model` writes them.
+message names the file, the key and the problem: types and structure, bounded sizes and
+the consistency of the lengths (`kc_ros.core.model_checks`), a model that cannot move,
+is singular or leaves points and angles undetermined (`kc_ros.core.model_motion`). The
+``calibration`` section holds the distances and body shapes found by
+`kc_ros.core.calibration.calibrate`; `save_model` writes them.
 """
 
+from collections import Counter
 from pathlib import Path
 import itertools
 import math
@@ -16,6 +19,12 @@ import yaml
 
 from kc_ros.core.constraints import Constraints
 from kc_ros.core.errors import ModelError
+from kc_ros.core.model_checks import (
+    apply_calibration as _apply_calibration, check_distances, check_partners as
+    _check_determined, check_plain, check_reachable, is_number, mapping as _mapping,
+    MAX_DISTANCES, MAX_FIXED, MAX_LINKS, MAX_NAMES, name_list as _name_list,
+    number as _number, short)
+from kc_ros.core.model_motion import check_motion
 from kc_ros.core.multibody import Model
 from kc_ros.core.placement import parse_rule
 
@@ -26,33 +35,6 @@ _ANGLE_KEYS = ('vector', 'reference', 'axis')
 
 def _err(source, key, problem):
     return ModelError(f'{source}: {key}: {problem}')
-
-
-def _name_list(source, key, value, allow_empty=True):
-    if value is None and allow_empty:
-        return []
-    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-        raise _err(source, key, f'must be a list of names, got {value!r}')
-    if not value and not allow_empty:
-        raise _err(source, key, 'must not be empty')
-    dup = sorted({v for v in value if value.count(v) > 1})
-    if dup:
-        raise _err(source, key, f'duplicate names {dup}')
-    return list(value)
-
-
-def _number(source, key, value):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise _err(source, key, f'must be a finite number, got {value!r}')
-    return float(value)
-
-
-def _mapping(source, key, value):
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        raise _err(source, key, f'must be a mapping, got {type(value).__name__}')
-    return value
 
 
 def load_model(path_or_dict, source=None):
@@ -79,14 +61,8 @@ def load_model(path_or_dict, source=None):
     if isinstance(path_or_dict, dict):
         return model_from_dict(path_or_dict, source or '<dict>')
     path = Path(path_or_dict)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ModelError(f'{path}: cannot read model file ({exc.strerror or exc})') from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ModelError(f'{path}: not valid YAML ({exc})') from None
+    from kc_ros.core.yaml_files import load_yaml_file   # bounded: size, depth, no aliases
+    data = load_yaml_file(path, ModelError, 'model file')
     return model_from_dict(data, str(path))
 
 
@@ -94,25 +70,28 @@ def model_from_dict(data, source='<dict>'):
     """Build a `Model` from the dictionary of a model file; see `load_model`."""
     if not isinstance(data, dict):
         raise ModelError(f'{source}: a model file must be a mapping at top level')
+    check_plain(source, data)
     unknown = sorted(set(data) - set(_TOP_KEYS))
     if unknown:
         raise _err(source, unknown[0], f'unknown key (valid keys: {", ".join(_TOP_KEYS)})')
     name = data.get('name', Path(source).stem)
     if not isinstance(name, str) or not name:
-        raise _err(source, 'name', f'must be a non-empty string, got {name!r}')
+        raise _err(source, 'name', f'must be a non-empty string, got {short(name)}')
     dim = data.get('dimension')
-    if isinstance(dim, bool) or not isinstance(dim, (int, float)) or dim not in (2, 3):
-        raise _err(source, 'dimension', f'must be 2 or 3, got {dim!r}')
+    if not is_number(dim) or dim not in (2, 3):
+        raise _err(source, 'dimension', f'must be 2 or 3, got {short(dim)}')
     dim = int(dim)
 
     markers = _name_list(source, 'markers', data.get('markers'), allow_empty=False)
     fixed_map = _mapping(source, 'fixed', data.get('fixed'))
+    if len(fixed_map) > MAX_FIXED:
+        raise _err(source, 'fixed', f'{len(fixed_map)} fixed points (at most {MAX_FIXED})')
     fixed_names, fixed = [], []
     for fname, pos in fixed_map.items():
         key = f'fixed.{fname}'
         if not isinstance(pos, (list, tuple)) or len(pos) != dim:
             raise _err(source, key, f'must be a list of {dim} coordinates (dimension {dim}), '
-                                    f'got {pos!r}')
+                                    f'got {short(pos)}')
         xyz = [_number(source, key, v) for v in pos] + [0.0] * (3 - dim)
         fixed_names.append(str(fname))
         fixed.append(xyz)
@@ -122,27 +101,44 @@ def model_from_dict(data, source='<dict>'):
     angle_names = [str(a) for a in angles_map]
 
     everything = markers + fixed_names + unmeasured + angle_names
-    dup = sorted({v for v in everything if everything.count(v) > 1})
+    if len(everything) > MAX_NAMES:
+        raise _err(source, 'markers/fixed/points/angles',
+                   f'{len(everything)} names (at most {MAX_NAMES})')
+    dup = sorted(n for n, c in Counter(everything).items() if c > 1)
     if dup:
         raise _err(source, 'markers/fixed/points/angles',
-                   f'names must be unique across points and angles; repeated: {dup}')
+                   f'names must be unique across points and angles; repeated: {short(dup)}')
     coord_points = markers + unmeasured
     index = {p: i for i, p in enumerate(coord_points)}
     index.update({f: len(coord_points) + i for i, f in enumerate(fixed_names)})
 
+    raw_calib = data.get('calibration_markers')
+    calib_names = set(raw_calib) if isinstance(raw_calib, list) else set()
+
     def point(key, p):
+        if not isinstance(p, str):
+            raise _err(source, key, f'must name points, got {short(p)}')
         if p not in index:
-            raise _err(source, key, f'unknown point {p!r} (known: {", ".join(index)})')
+            if p in angle_names:
+                raise _err(source, key, f'{p!r} is an angle, not a point')
+            if p in calib_names:
+                raise _err(source, key, f'{p!r} is a calibration marker (of calibration '
+                                        f'trials only), not a point of the model')
+            known = ', '.join(itertools.islice(index, 20)) + (', ...' if len(index) > 20 else '')
+            raise _err(source, key, f'unknown point {p!r} (known: {known})')
         return index[p]
 
     pairs, lengths, sources = [], [], []
     links = data.get('links') or []
-    if not isinstance(links, list):
+    if not isinstance(links, (list, tuple)):
         raise _err(source, 'links', 'must be a list of [a, b, length]')
+    if len(links) > MAX_LINKS:
+        raise _err(source, 'links', f'{len(links)} links (at most {MAX_LINKS})')
     for k, link in enumerate(links):
         key = f'links[{k}]'
         if not isinstance(link, (list, tuple)) or len(link) not in (2, 3):
-            raise _err(source, key, f'must be [a, b, length] (length may be null), got {link!r}')
+            raise _err(source, key, f'must be [a, b, length] (length may be null), '
+                                    f'got {short(link)}')
         a, b = link[0], link[1]
         ia, ib = point(key, a), point(key, b)
         if ia == ib:
@@ -166,6 +162,9 @@ def model_from_dict(data, source='<dict>'):
         if len(members) < 2:
             raise _err(source, key, 'a body needs at least two points')
         idx = [point(key, p) for p in members]
+        if len(pairs) + len(idx) * (len(idx) - 1) // 2 > MAX_DISTANCES:
+            raise _err(source, key, f'links and bodies give more than {MAX_DISTANCES} '
+                                    f'distances')
         bodies[str(bname)] = tuple(members)
         for ia, ib in itertools.combinations(idx, 2):
             if ia >= len(coord_points) and ib >= len(coord_points):
@@ -210,7 +209,7 @@ def model_from_dict(data, source='<dict>'):
                 raise _err(source, sub, 'is only for 3D models (planar angles are about z)')
             ends = _name_list(source, sub, value)
             if len(ends) != 2 or ends[0] == ends[1]:
-                raise _err(source, sub, f'must name two different points, got {value!r}')
+                raise _err(source, sub, f'must name two different points, got {short(value)}')
             i0, i1 = point(sub, ends[0]), point(sub, ends[1])
             if part == 'vector' and i0 >= n_cp and i1 >= n_cp:
                 raise _err(source, sub, 'joins two fixed points: the angle would be constant')
@@ -220,11 +219,12 @@ def model_from_dict(data, source='<dict>'):
     drivers = _name_list(source, 'drivers', data.get('drivers'))
     for d in drivers:
         if d not in angle_names:
-            raise _err(source, 'drivers', f'{d!r} is not an angle (angles: {angle_names})')
+            raise _err(source, 'drivers', f'{d!r} is not an angle (angles: {short(angle_names)})')
 
     weights_map = _mapping(source, 'weights', data.get('weights'))
     axes = dim
     weights = np.ones(n_cp * dim + len(angle_names))
+    angle_index = {a: j for j, a in enumerate(angle_names)}
     for wname, w in weights_map.items():
         key = f'weights.{wname}'
         w = _number(source, key, w)
@@ -233,8 +233,8 @@ def model_from_dict(data, source='<dict>'):
         if wname in index and index[wname] < n_cp:
             i = index[wname]
             weights[i * axes:(i + 1) * axes] = w
-        elif wname in angle_names:
-            weights[n_cp * dim + angle_names.index(wname)] = w
+        elif wname in angle_index:
+            weights[n_cp * dim + angle_index[wname]] = w
         else:
             raise _err(source, key, 'not a marker, unmeasured point or angle of this model')
     for pname in unmeasured:
@@ -243,8 +243,12 @@ def model_from_dict(data, source='<dict>'):
 
     _check_determined(source, dim, coord_points, markers, pairs, angle_rows)
 
+    keys = [f'links[{k}]' if s == 'link' else f'bodies.{s}' for k, s in enumerate(sources)]
     shapes = _apply_calibration(source, data.get('calibration'), index, pairs, lengths,
-                                bodies)
+                                bodies, keys)
+    check_distances(source, coord_points + fixed_names, n_cp, pairs, lengths, keys, sources,
+                    np.array(fixed, float).reshape(-1, 3))
+    check_reachable(source, coord_points, len(markers), n_cp, pairs)
     pairs_arr = np.array(pairs, int).reshape(-1, 2)
     lengths_arr = np.array(lengths, float)
     fixed_arr = np.array(fixed, float).reshape(-1, 3)
@@ -252,76 +256,17 @@ def model_from_dict(data, source='<dict>'):
                               np.array(angle_rows, int).reshape(-1, 6))
     for arr in (pairs_arr, lengths_arr, fixed_arr, weights):
         arr.flags.writeable = False
-    return Model(name=name, dimension=dim, marker_names=tuple(markers),
-                 unmeasured_names=tuple(unmeasured), fixed_names=tuple(fixed_names),
-                 fixed=fixed_arr, angle_names=tuple(angle_names), pairs=pairs_arr,
-                 lengths=lengths_arr, pair_sources=tuple(sources),
-                 angle_points=tuple(tuple(r) for r in angle_rows),
-                 driver_names=tuple(drivers), weights=weights, point_rules=rules,
-                 bodies=bodies, calibration_markers=tuple(calib_markers),
-                 point_specs={p: points_map[p] for p in unmeasured}, source=source,
-                 constraints=constraints, shapes=shapes)
-
-
-def _apply_calibration(source, calib, index, pairs, lengths, bodies):
-    """
-    Fill open distances from the ``calibration`` section; return its body shapes.
-
-    ``calibration: {distances: [[a, b, L], ...], shapes: {BODY: [[x, y, z], ...]},
-    spread: [...]}`` (a shape lists its body's points in the order of ``bodies``).
-    """
-    calib = _mapping(source, 'calibration', calib)
-    bad = sorted(set(calib) - {'distances', 'spread', 'shapes'})
-    if bad:
-        raise _err(source, f'calibration.{bad[0]}',
-                   'unknown key (valid: distances, spread, shapes)')
-    shapes = {}
-    for bname, shape in _mapping(source, 'calibration.shapes', calib.get('shapes')).items():
-        key = f'calibration.shapes.{bname}'
-        if bname not in bodies:
-            raise _err(source, key, 'is not a body of this model')
-        try:
-            shapes[bname] = np.array(shape, float).reshape(len(bodies[bname]), 3)
-        except (TypeError, ValueError):
-            raise _err(source, key, f'must be one [x, y, z] per point of the body '
-                                    f'({len(bodies[bname])})') from None
-    where = {}
-    for k, (ia, ib) in enumerate(pairs):
-        where.setdefault(frozenset((ia, ib)), []).append(k)
-    for n, entry in enumerate(calib.get('distances') or []):
-        key = f'calibration.distances[{n}]'
-        if not isinstance(entry, (list, tuple)) or len(entry) != 3:
-            raise _err(source, key, f'must be [a, b, length], got {entry!r}')
-        for p in entry[:2]:
-            if p not in index:
-                raise _err(source, key, f'unknown point {p!r}')
-        length = _number(source, key, entry[2])
-        if length <= 0:
-            raise _err(source, key, f'length must be positive, got {length}')
-        ks = where.get(frozenset((index[entry[0]], index[entry[1]])))
-        if not ks:
-            raise _err(source, key, f'{entry[0]}-{entry[1]} is not a link or body pair')
-        for k in ks:
-            if math.isnan(lengths[k]):
-                lengths[k] = length
-    return shapes
-
-
-def _check_determined(source, dim, coord_points, markers, pairs, angle_rows):
-    """Refuse unmeasured points that the distance constraints cannot pin down."""
-    n_cp = len(coord_points)
-    partners = {i: set() for i in range(len(markers), n_cp)}
-    for ia, ib in pairs:
-        if ia in partners:
-            partners[ia].add(ib)
-        if ib in partners:
-            partners[ib].add(ia)
-    for i, others in partners.items():
-        if len(others) < dim:
-            raise _err(source, f'points.{coord_points[i]}',
-                       f'is left free by the constraints: it is tied by distances to '
-                       f'{len(others)} point(s), a {dim}D point needs at least {dim} '
-                       f'(put it in bodies or links)')
+    model = Model(name=name, dimension=dim, marker_names=tuple(markers),
+                  unmeasured_names=tuple(unmeasured), fixed_names=tuple(fixed_names),
+                  fixed=fixed_arr, angle_names=tuple(angle_names), pairs=pairs_arr,
+                  lengths=lengths_arr, pair_sources=tuple(sources),
+                  angle_points=tuple(tuple(r) for r in angle_rows),
+                  driver_names=tuple(drivers), weights=weights, point_rules=rules,
+                  bodies=bodies, calibration_markers=tuple(calib_markers),
+                  point_specs={p: points_map[p] for p in unmeasured}, source=source,
+                  constraints=constraints, shapes=shapes)
+    check_motion(model)
+    return model
 
 
 def save_model(model, path, spread=None, comment=None):
@@ -335,7 +280,9 @@ def save_model(model, path, spread=None, comment=None):
     ----------
     model : Model
     path : str or Path
-        The YAML file written (replaced if it exists).
+        The YAML file written (replaced if it exists), atomically
+        (`kc_ros.core.atomic.write_text`): if writing fails (a full disk: a
+        ``ModelError`` naming the file) an existing file is left as it was.
     spread : sequence of float, optional
         The SD of each distance over the calibration trial (the ``spread`` of
         `kc_ros.core.calibration.calibrate`), written as ``calibration.spread``.
@@ -353,8 +300,18 @@ def save_model(model, path, spread=None, comment=None):
         data['calibration']['shapes'] = {b: s.tolist() for b, s in model.shapes.items()}
     if spread is not None:
         data['calibration']['spread'] = [float(x) for x in spread]
+    from kc_ros.core.atomic import write_text
     head = ''.join(f'# {line}\n' for line in (comment or '').splitlines())
-    Path(path).write_text(head + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+
+    class NoAliasDumper(yaml.SafeDumper):   # a repeated object written out: no aliases,
+        def ignore_aliases(self, data):     # which the reader refuses
+            return True
+    text = head + yaml.dump(data, Dumper=NoAliasDumper, sort_keys=False,
+                            default_flow_style=None)
+    try:
+        write_text(path, text)
+    except OSError as exc:
+        raise ModelError(f'{path}: cannot write: {exc.strerror or exc}') from exc
 
 
 def model_dict(model):

@@ -142,8 +142,14 @@ class Model:
 
     def with_lengths(self, lengths):
         """Return the model with the distance lengths replaced (e.g. after calibration)."""
-        lengths = np.array(lengths, float).reshape(self.lengths.shape)
+        try:
+            lengths = np.array(lengths, float).reshape(self.lengths.shape)
+        except (TypeError, ValueError):
+            raise ModelError(f'{self.source}: calibrated lengths must be {len(self.lengths)} '
+                             f'numbers, one per distance') from None
         if np.any(lengths[np.isfinite(lengths)] <= 0):
             raise ModelError(f'{self.source}: calibrated lengths must be positive')
+        if np.isinf(lengths).any():
+            raise ModelError(f'{self.source}: calibrated lengths must be finite')
         lengths.flags.writeable = False
         return replace(self, lengths=lengths, constraints=self.constraints.with_lengths(lengths))

@@ -11,11 +11,11 @@ Motion-Analysis TRC files are usually Y-up, clinical C3D files usually Z-up
 convention needs its own alignment for the other.
 
 TRC is the tab-separated text format of Motion Analysis, as written and read
-by OpenSim (``TRCFileAdapter``). C3D is read with ``ezc3d``
-(https://github.com/pyomeca/ezc3d), the maintained reader; it already
-returns NaN for samples whose residual word is negative ("invalid"), and
-the reader masks ``residual < 0`` again so the rule does not depend on
-ezc3d's version.
+by OpenSim (``TRCFileAdapter``). C3D is read by `kc_ros.io.c3d`'s own reader
+(header, parameters and 3D points, every declared size checked against the
+file): a sample whose residual word is negative ("invalid") is NaN, as ezc3d
+(https://github.com/pyomeca/ezc3d) returns it. Any file that cannot be read as
+expected is a `BagError` naming the file.
 
 `read_mocap` picks the reader by the file's suffix. The trial is
 `kc_ros.io.mocap_trial`, the readers `kc_ros.io.trc` and `kc_ros.io.c3d`;

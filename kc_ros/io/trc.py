@@ -208,8 +208,9 @@ def read_trc(path):
     Raises
     ------
     BagError
-        If the file cannot be read, is not a TRC file, its header is
-        incomplete or not numeric, the marker count disagrees with
+        If the file cannot be read (missing, a directory), is not a TRC file,
+        its header is incomplete or not numeric, it has no markers, the marker
+        count disagrees with
         ``NumMarkers``, the row count disagrees with ``NumFrames``, or a row
         holds a non-numeric value, too many values, or a time that does not
         increase. The message names the file and the line number.
@@ -221,6 +222,8 @@ def read_trc(path):
     rate_hz = _header_number(path, header, 'DataRate', float)
     num_frames = _header_number(path, header, 'NumFrames', int)
     num_markers = _header_number(path, header, 'NumMarkers', int)
+    if num_markers == 0:
+        raise BagError(f'{path}, line 3: NumMarkers=0, the file holds no marker to read')
     units = header['Units']
     scale = metres_per_unit(units, f'{path}, line 3')
 

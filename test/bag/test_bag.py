@@ -646,7 +646,9 @@ def test_import_c3d_keeps_missing_samples_as_nan(tmp_path, capsys):
 
 def write_leg_model(tmp_path, **changes):
     path = tmp_path / 'leg.yaml'
-    path.write_text(yaml.safe_dump(dict(LEG_MODEL, **changes)))
+    # written out in full: model files refuse YAML anchors and aliases
+    dumper = type('NoAliases', (yaml.SafeDumper,), {'ignore_aliases': lambda self, data: True})
+    path.write_text(yaml.dump(dict(LEG_MODEL, **changes), Dumper=dumper))
     return path
 
 

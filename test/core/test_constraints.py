@@ -19,7 +19,7 @@ MODELS = {
         'dimension': 2, 'markers': ['P', 'Q'], 'links': [['P', 'Q', 1.5]]},
     'distance marker-fixed 2D': {
         'dimension': 2, 'markers': ['P'], 'fixed': {'A': [0.3, -0.2]},
-        'links': [['A', 'P', 1.0], ['P', 'A', 0.5]]},
+        'links': [['A', 'P', 1.0], ['P', 'A', 1.0]]},   # both orders; one length
     'planar absolute angle': {
         'dimension': 2, 'markers': ['P', 'Q'], 'angles': {'th': {'vector': ['P', 'Q']}}},
     'planar absolute angle from a fixed point': {

@@ -288,13 +288,13 @@ def test_fixed_point_dimension_in_3d(tmp_path):
 def test_unmeasured_point_in_3d_needs_three_distances(tmp_path):
     data = cluster_dict()
     data['bodies'] = {}
-    data['links'] += [['M1', 'J', 0.1], ['M2', 'J', 0.1]]
+    data['links'] += [['M1', 'J', 0.2], ['M2', 'J', 0.2]]
     path = write(tmp_path, data)
     with pytest.raises(ModelError, match=re.escape(f'{path}: points.J: ')
                        + r'is left free by the constraints: it is tied by distances to '
                        r'2 point\(s\), a 3D point needs at least 3'):
         load_model(path)
-    data['links'].append(['M3', 'J', 0.1])
+    data['links'].append(['M3', 'J', 0.2])
     assert load_model(write(tmp_path, data)).unmeasured_names == ('J',)
 
 
@@ -362,19 +362,31 @@ def expected_distances(model, markers):
                             for a, b in model.pairs])
 
 
-def embedding_residual(model, lengths, body):
-    """How far a body's distances are from those of any rigid 3D shape (classical MDS)."""
-    names = model.point_names + model.fixed_names
-    members = list(model.bodies[body])
-    n = len(members)
-    D2 = np.zeros((n, n))
-    for k, (a, b) in enumerate(model.pairs):
-        if model.pair_sources[k] == body:
-            i, j = members.index(names[a]), members.index(names[b])
-            D2[i, j] = D2[j, i] = lengths[k] ** 2
-    C = np.eye(n) - 1.0 / n
-    eig = np.sort(np.linalg.eigvalsh(-0.5 * C @ D2 @ C))[::-1]
-    return max(abs(eig[3:]).max(), max(0.0, -eig[:3].min())) / eig[0]
+def assert_shape_distances(calibrated, body):
+    """
+    A body's calibrated distances are those of its calibrated (rigid) shape.
+
+    Except a pair that is also a link of known length: it keeps the link's length (one
+    pair, one length; the model file would be refused otherwise).
+    """
+    names = calibrated.point_names + calibrated.fixed_names
+    members = list(calibrated.bodies[body])
+    shape = calibrated.shapes[body]
+    linked = {frozenset(p): L for p, L, src in zip(calibrated.pairs.tolist(),
+                                                   calibrated.lengths,
+                                                   calibrated.pair_sources) if src == 'link'}
+    checked = 0
+    for k, (a, b) in enumerate(calibrated.pairs.tolist()):
+        if calibrated.pair_sources[k] != body:
+            continue
+        if frozenset((a, b)) in linked:
+            assert calibrated.lengths[k] == linked[frozenset((a, b))]
+            continue
+        i, j = members.index(names[a]), members.index(names[b])
+        assert calibrated.lengths[k] == pytest.approx(np.linalg.norm(shape[i] - shape[j]),
+                                                      rel=1e-12)
+        checked += 1
+    assert checked == len(members) * (len(members) - 1) // 2 - 1
 
 
 def test_calibrate_rigid_cluster_with_noise():
@@ -388,7 +400,7 @@ def test_calibrate_rigid_cluster_with_noise():
     # the open link is the median of its distance; the body's distances are those of one
     # rigid shape (embeddable in 3D), close to the distance-by-distance medians
     assert calibrated.lengths[0] == pytest.approx(np.median(d[:, 0]), rel=1e-12)
-    assert embedding_residual(model, calibrated.lengths, 'seg') < 1e-10
+    assert_shape_distances(calibrated, 'seg')
     np.testing.assert_allclose(calibrated.lengths[body], np.median(d, axis=0)[body], atol=3e-4)
     assert calibrated.lengths[1] == 0.3                  # a known length is kept
     np.testing.assert_allclose(spread[open_], np.std(d, axis=0)[open_], rtol=1e-10)
@@ -433,7 +445,7 @@ def test_calibrate_ignores_missing_samples():
     open_ = np.isnan(model.lengths)
     body = np.array([s == 'seg' for s in model.pair_sources])
     assert not np.isnan(calibrated.lengths).any()
-    assert embedding_residual(model, calibrated.lengths, 'seg') < 1e-10
+    assert_shape_distances(calibrated, 'seg')
     np.testing.assert_allclose(calibrated.lengths[body], np.nanmedian(d, axis=0)[body],
                                atol=3e-4)
     np.testing.assert_allclose(spread[open_], np.nanstd(d, axis=0)[open_], rtol=1e-10)
@@ -502,7 +514,9 @@ def test_with_lengths_refuses_non_positive():
 def test_with_lengths_updates_constraints():
     model = model_from_dict(cluster_dict())
     rng = np.random.default_rng(0)
-    lengths = rng.uniform(0.1, 1.0, len(model.lengths))
+    # The distances of random points: lengths a model file may give (one per pair).
+    points = np.vstack([rng.uniform(-1.0, 1.0, (model.n_points, 3)), model.fixed])
+    lengths = np.linalg.norm(points[model.pairs[:, 0]] - points[model.pairs[:, 1]], axis=1)
     new = model.with_lengths(lengths)
     np.testing.assert_array_equal(new.lengths, lengths)
     np.testing.assert_array_equal(new.constraints.lengths, lengths)
@@ -560,7 +574,7 @@ def test_save_model_round_trip(tmp_path):
 
 def test_calibration_section_fills_open_lengths_only():
     data = cluster_dict()
-    data['calibration'] = {'distances': [['M1', 'M2', 0.5], ['M3', 'M4', 0.25],
+    data['calibration'] = {'distances': [['M1', 'M2', 0.3], ['M3', 'M4', 0.25],
                                          ['J', 'M2', 0.125]]}
     model = model_from_dict(data)
     names = model.point_names + model.fixed_names
