@@ -21,7 +21,12 @@ INPUT_TOPIC = '/markers'
 # The node's outputs (DESIGN.md, Topics), in the root namespace.
 OUTPUT_TOPICS = {'/consistent/markers': CLOUD, '/consistent/velocities': CLOUD,
                  '/consistent/accelerations': CLOUD, '/consistent/coordinates': TRAJECTORY,
-                 '/joint_states': JOINT_STATE, '/diagnostics': DIAGNOSTICS}
+                 '/joint_states': JOINT_STATE, '/diagnostics': DIAGNOSTICS,
+                 # the views of kc_ros.ros.views
+                 '/consistent/skeleton': 'visualization_msgs/msg/MarkerArray',
+                 '/consistent/poses': 'geometry_msgs/msg/PoseArray',
+                 '/consistent/joint_states': JOINT_STATE,
+                 '/consistent/joint_accelerations': 'std_msgs/msg/Float64MultiArray'}
 TRUTH_TOPICS = {'/truth/markers': CLOUD, '/truth/velocities': CLOUD,
                 '/truth/accelerations': CLOUD, '/truth/coordinates': TRAJECTORY}
 NODE_NAME = 'kc_node'

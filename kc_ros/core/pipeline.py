@@ -409,10 +409,10 @@ class Pipeline:
         return drops
 
     def _advance(self, t, m, weights, tag):
-        """One checked frame through the estimator: the estimates that are ready."""
-        frame = self._frames.prepare(t, m, weights, tag)
+        """One checked frame through the estimator (refused: no state changed)."""
+        out = self._frames.through(self._estimator, t, m, weights, tag)
         self._t_newest = t
-        return self._estimator.advance(frame)
+        return out
 
     # -- tuning -------------------------------------------------------------------------
     def _choose(self, held):
