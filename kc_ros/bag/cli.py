@@ -52,8 +52,17 @@ def _parser():
     sub = ap.add_subparsers(dest='command', required=True, metavar='COMMAND')
 
     p = sub.add_parser('process', help='run the pipeline over a bag (the node, offline)')
-    p.add_argument('input', metavar='IN', help='input bag (.mcap)')
-    p.add_argument('output', metavar='OUT', help='output bag: input topics plus the outputs')
+    p.add_argument('paths', nargs='+', metavar='IN [OUT]',
+                   help='input bag (.mcap) and output bag (input topics plus the outputs); '
+                   'with -o DIR: every argument is an input (bags, folders of .mcap, glob '
+                   'patterns) and each output is DIR/<input name>')
+    p.add_argument('-o', '--output-dir', metavar='DIR',
+                   help='process several trials, writing DIR/<input name> for each')
+    p.add_argument('--jobs', type=int, default=None, metavar='N',
+                   help='with -o: trials processed at a time (a process pool; default 1)')
+    p.add_argument('--scheduler', metavar='ADDRESS',
+                   help="with -o: run the trials on a dask.distributed cluster at ADDRESS "
+                   "('local': an embedded LocalCluster of --jobs workers)")
     p.add_argument('--params', metavar='FILE',
                    help='ROS parameters file (config/kc_node.yaml); defaults if omitted')
     p.add_argument('--model', metavar='FILE', help='model file (overrides the model parameter)')
@@ -161,9 +170,23 @@ VERBS = {'process': 'process', 'fourbar': 'fourbar', 'score': 'score', 'info': '
          'replay': 'replay', 'record': 'record'}
 
 
+def _process_form(args, parser):
+    """``process IN OUT`` or ``process IN... -o DIR``: which, and its arguments checked."""
+    if args.output_dir is None:
+        if len(args.paths) != 2 or args.jobs is not None or args.scheduler:
+            parser.error('process: give IN OUT, or several inputs with -o DIR '
+                         '(--jobs and --scheduler need -o)')
+        args.input, args.output = args.paths
+        return 'process'
+    if args.jobs is not None and not 1 <= args.jobs <= 1024:
+        parser.error(f'process: --jobs must be in [1, 1024], got {args.jobs}')
+    return 'batch'
+
+
 def _run(args):
     """Run the verb's module (imported on use: replay and record need an rclpy graph)."""
-    module = importlib.import_module(f'kc_ros.bag.{VERBS[args.command]}')
+    verb = VERBS[args.command] if args.command != 'process' else args.form
+    module = importlib.import_module(f'kc_ros.bag.{verb}')
     return module.run(args)
 
 
@@ -183,7 +206,10 @@ def main(argv=None):
 
     """
     try:
-        args = _parser().parse_args(argv)
+        parser = _parser()
+        args = parser.parse_args(argv)
+        if args.command == 'process':
+            args.form = _process_form(args, parser)
     except SystemExit as exc:   # --help (0) or a usage error (2, message printed)
         return exc.code if isinstance(exc.code, int) else 2
     try:

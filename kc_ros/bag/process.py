@@ -8,10 +8,11 @@ from pathlib import Path
 import sys
 import time
 
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
 
-from kc_ros.bag.common import (CLOUD, INPUT_TOPIC, NODE_NAME, OUTPUT_TOPICS, absolute_topic,
+from kc_ros.bag.common import (INPUT_TOPIC, NODE_NAME, OUTPUT_TOPICS, absolute_topic,
                                as_model, as_params, Progress)
 from kc_ros.bag.input_checks import LogOrder, no_frames, NoFramesError
 from kc_ros.core.errors import BagError
@@ -20,9 +21,11 @@ from kc_ros.core.stats import recovery_report
 from kc_ros.core.stream import Stream
 from kc_ros.io.bagio import BagReader, BagWriter
 from kc_ros.io.cdr import CdrCloud, cloud_from_cdr, FrameEncoder
+from kc_ros.io.cdr_message import serialize
 from kc_ros.io.mocap_trial import FrameWindow
-from kc_ros.ros.conversions import (diagnostics_from_stats, markers_from_cloud, stamp_from_ns,
-                                    stamp_to_ns, stamp_to_sec)
+from kc_ros.ros.conversions import diagnostics_from_stats, stamp_from_ns, stamp_to_ns, stamp_to_sec
+from kc_ros.ros.inputs import MarkerInput, MESSAGE_TYPES, MOCAP4R2, POINTCLOUD
+from kc_ros.ros.views import ViewBuilder
 
 
 @dataclass
@@ -133,7 +136,8 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
     model : Model, str or Path, optional
         Overrides the ``model`` parameter.
     input_topic : str
-        The PointCloud2 marker topic.
+        The marker topic: PointCloud2 (``input.marker_names`` applies) or
+        mocap4r2_msgs/Markers (``input.mapping_file`` applies), whatever ``input.type``.
     force : bool
         Overwrite an existing ``out_path``.
     progress : bool, optional
@@ -176,15 +180,17 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         raise BagError(f'{reader.error}; {out_path} not written')
     if input_topic not in topics:
         raise BagError(f'{in_path}: no topic {input_topic}; it has {sorted(topics)}')
-    if topics[input_topic].msg_type != CLOUD:
+    kinds = {t: k for k, t in MESSAGE_TYPES.items()}
+    if topics[input_topic].msg_type not in kinds:
         raise BagError(f'{in_path}: topic {input_topic} has type '
-                       f'{topics[input_topic].msg_type}, not {CLOUD}')
+                       f'{topics[input_topic].msg_type}, not {" or ".join(kinds)}')
     if reader.error:
         raise BagError(f'{reader.error}; {out_path} not written')
     if not topics[input_topic].message_count:
         raise NoFramesError(no_frames(in_path, input_topic, topics))
     window.check(topics[input_topic].message_count)   # frame:N now, seconds when read
-    run = _Run(model, params, input_topic, zero_lag=zero_lag)
+    run = _Run(model, params, input_topic, zero_lag=zero_lag,
+               kind=kinds[topics[input_topic].msg_type])
     summary = run.summary
     lag = params['smoother.lag_frames']
     summary.lag = 'zero-lag (whole trial smoothed)' if zero_lag else (
@@ -244,10 +250,13 @@ class _Run:
 
     """
 
-    def __init__(self, model, params, input_topic, zero_lag=False):
+    def __init__(self, model, params, input_topic, zero_lag=False, kind=POINTCLOUD):
         self.model = model
+        self.input = MarkerInput(params, kind)   # the topic's type decides, not input.type
+        self.input.check(model)
         self.stream = Stream(Pipeline(model, params, zero_lag=zero_lag), clock=_stamp_ns)
         self.encoder = FrameEncoder(model)
+        self.views = ViewBuilder(model)   # skeleton, poses, joint_states, accelerations
         self.summary = ProcessSummary('', '', input_topic)
         self.input_topic = input_topic
         self._last_log = 0   # log ns of the last frame with outputs
@@ -256,8 +265,14 @@ class _Run:
         self._index = {}     # its stamp (ns) -> position in _logs
 
     def frame(self, data, log_ns):
-        msg = cloud_from_cdr(data)
-        if msg is None:
+        msg = cloud_from_cdr(data) if self.input.kind == POINTCLOUD else None
+        if self.input.kind == MOCAP4R2:
+            try:
+                msg = deserialize_message(data, self.input.msg_class)
+            except Exception as exc:  # rclpy raises assorted types on bad CDR
+                return self._encode(self.stream.refuse(
+                    'undecodable', f'cannot deserialize: {exc}', (log_ns, None)), log_ns)
+        elif msg is None:
             try:
                 full = deserialize_message(data, PointCloud2)
             except Exception as exc:  # rclpy raises assorted types on bad CDR
@@ -268,7 +283,7 @@ class _Run:
                            full.width, tuple(full.fields), full.is_bigendian, full.point_step,
                            full.row_step, full.data)
         # a CdrCloud has the stamp's sec and nanosec
-        tag = (stamp_to_ns(msg), msg.frame_id)
+        tag = (stamp_to_ns(_stamp(msg)), _stamp(msg, 'frame_id'))
         before = self._index.get(tag[0])
         self._index[tag[0]] = len(self._logs)
         self._logs.append(log_ns)
@@ -285,7 +300,7 @@ class _Run:
         return min(self._logs[i + self._lag], log_ns)
 
     def _arrays(self, msg):
-        return stamp_to_sec(msg), markers_from_cloud(msg, self.model.n_markers)
+        return stamp_to_sec(_stamp(msg)), self.input.markers(msg, self.model)
 
     def _encode(self, step, log_ns):
         """
@@ -305,6 +320,9 @@ class _Run:
                     ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd),
                      at),
                     ('/joint_states', enc.joint_state(head, est.q, est.qd), at)]
+            header = Header(stamp=stamp_from_ns(est.tag[0]), frame_id=est.tag[1])
+            out += [(absolute_topic(topic), serialize(msg), at)
+                    for topic, msg in self.views.messages(est, header)]
             self._last_log = max(self._last_log, at)
             if item.diagnostics is not None:
                 out.append(('/diagnostics', self._diagnostics(item.diagnostics, est.tag), at))
@@ -314,7 +332,7 @@ class _Run:
         self.summary.diagnostics += 1
         msg = diagnostics_from_stats(values, stamp_from_ns(tag[0]), '/' + NODE_NAME,
                                      self.input_topic)
-        return serialize_message(msg)
+        return serialize(msg)
 
     def finish(self, log_ns=None):
         """
@@ -351,6 +369,14 @@ class _Run:
             if pipe.lag != 0:
                 summary.filter_events['smoothed frames that kept their filtered '
                                       'estimate'] = pipe.smoothing_fallbacks
+
+
+def _stamp(msg, what='stamp'):
+    """The stamp (or frame id) of a CdrCloud (its own) or of a message with a header."""
+    header = getattr(msg, 'header', None)
+    if header is None:
+        return msg if what == 'stamp' else msg.frame_id
+    return getattr(header, what)
 
 
 def _stamp_ns(tag):

@@ -34,8 +34,11 @@ MESSAGE_TYPES = (
     'std_msgs/msg/Float32MultiArray', 'std_msgs/msg/Float64MultiArray',
     'std_msgs/msg/Int32MultiArray', 'std_msgs/msg/Int64MultiArray',
     'std_msgs/msg/UInt8MultiArray', 'std_msgs/msg/UInt32MultiArray',
-    'visualization_msgs/msg/MarkerArray',
-    'geometry_msgs/msg/PoseArray',
+    'visualization_msgs/msg/MarkerArray',     # consistent/skeleton
+    'visualization_msgs/msg/Marker', 'geometry_msgs/msg/Point',
+    'geometry_msgs/msg/PoseArray',            # consistent/poses
+    'geometry_msgs/msg/Pose', 'std_msgs/msg/ColorRGBA',
+    'std_msgs/msg/MultiArrayLayout', 'std_msgs/msg/MultiArrayDimension',
     'mocap4r2_msgs/msg/Markers',              # optional: may not be installed
 )
 _ALLOWED = {t: (t.rsplit('/', 1)[0].replace('/', '.'), t.rsplit('/', 1)[1])
