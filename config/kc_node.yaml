@@ -41,6 +41,15 @@
     tuning:
       frames: 100               # frames held at the start to choose the auto values, in [30, 1e5]
     input:
+      type: pointcloud          # markers topic: pointcloud (sensor_msgs/PointCloud2) or
+                                # mocap4r2_markers (mocap4r2_msgs/Markers of the MOCAP4ROS2
+                                # drivers); fixed when the node starts; kc_bag process reads
+                                # the bag topic's type
+      marker_names: []          # pointcloud: the names of the cloud's points in their order
+                                # (others ignored, model markers not named are missing);
+                                # [] = one point per model marker, in model order
+      mapping_file: ''          # mocap4r2_markers: YAML file of marker index -> name ('7': LASI)
+                                # for markers published without a name; '' = none
       max_distance: 0.0         # m; a marker farther than this from its last estimate is missing
                                 # in that frame (so always is one beyond 1e6 m, or farther from
                                 # most other markers than the model allows by 10 model lengths);
@@ -63,3 +72,6 @@
                                 # in [1, 1e4] (read-only: fixed when the node starts)
     diagnostics_period: 1.0     # s between /diagnostics messages, in [1e-6, 3600]; below 0.1 s
                                 # one after each frame at most (and every 0.1 s without frames)
+    diagnostics:                # /diagnostics is WARN when, in the last period,
+      min_converged: 0.95       # a smaller share of the estimates converged, in [0, 1]
+      max_dropped: 0.05         # or a larger share of the frames was dropped, in [0, 1]

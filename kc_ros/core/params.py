@@ -41,7 +41,7 @@ class Param:
     name : str
         Dotted name (``smoother.gamma``).
     type : type
-        ``str``, ``int`` or ``float``: the ROS type of its value (and of `default`).
+        ``str``, ``int``, ``float`` or ``list`` (of strings): the ROS type of its value.
     default : object
         The default (``'auto'`` for a parameter whose default is chosen on the stream).
     text : str
@@ -67,6 +67,8 @@ class Param:
         A further condition involving other parameters, checked by `validate`.
     read_only : bool
         Fixed when the node starts.
+    empty : bool
+        '' is allowed.
 
     """
 
@@ -85,11 +87,15 @@ class Param:
     condition: str = ''
     constraint: str = ''
     read_only: bool = False
+    empty: bool = False
 
     def range_text(self):
         """The range as words: ``'> 0'``, ``'in (0, 1]'``, ``'an integer >= 1'``, ``''``."""
         if self.type is str:
-            return f'one of {", ".join(self.choices)}' if self.choices else 'a non-empty string'
+            return f'one of {", ".join(self.choices)}' if self.choices else \
+                'a string' if self.empty else 'a non-empty string'
+        if self.type is list:
+            return 'a list of distinct non-empty strings'
         low, high = _number(self.low), _number(self.high)
         if self.low is not None and self.high is not None:
             text = (f'in {"(" if self.low_open else "["}{low}, {high}'
@@ -196,11 +202,22 @@ TABLE = (
     Param('calibration.frames', int, 0, '> 0 calibrates a model with open lengths from the '
           'first frames of the stream (they are dropped, reason calibrating); 0 = such a model '
           'is refused', unit='frames', low=0, high=1000000),
+    Param('input.type', str, 'pointcloud', 'pointcloud (sensor_msgs/PointCloud2) | '
+          'mocap4r2_markers (mocap4r2_msgs/Markers)',
+          choices=('pointcloud', 'mocap4r2_markers'), read_only=True),
+    Param('input.marker_names', list, [], "pointcloud: the names of the cloud's points "
+          "(others ignored); empty = model order"),
+    Param('input.mapping_file', str, '', 'mocap4r2_markers: YAML index -> name, for '
+          'markers without a name', empty=True, hint="'' = none"),
     Param('qos_depth', int, 100, 'queue depth of the subscription and the publishers; fixed '
           'when the node starts', unit='messages', low=1, high=10000, read_only=True),
     Param('diagnostics_period', _F, 1.0, 'time between /diagnostics messages; the node sends '
           'one at most every 1 ms, and below 0.1 s only after frames came in (a short period '
           'gives one after each frame)', unit='s', low=1.0e-6, high=3600.0),
+    Param('diagnostics.min_converged', _F, 0.95, 'WARN below this converged share of the '
+          "period's estimates", low=0.0, high=1.0),
+    Param('diagnostics.max_dropped', _F, 0.05, "WARN above this dropped share of the period's "
+          'frames', low=0.0, high=1.0),
 )
 PARAMS = MappingProxyType({p.name: p for p in TABLE})
 # name: (default, description with unit and range)
@@ -330,10 +347,16 @@ def validate(values, source='<parameters>'):
 def _typed(p, value, source):
     """The value of parameter `p` as its type, its type and integer range checked."""
     if p.type is str:
-        if not isinstance(value, str) or not value:
-            raise ParamError(f'{source}: {p.name}: must be a non-empty string, '
+        if not isinstance(value, str) or not (value or p.empty):
+            raise ParamError(f'{source}: {p.name}: must be {p.range_text()}, '
                              f'got {_show(value)}')
         return value
+    if p.type is list:
+        if not isinstance(value, (list, tuple)) or len(set(map(str, value))) < len(value) \
+                or not all(isinstance(v, str) and v for v in value):
+            raise ParamError(f'{source}: {p.name}: must be {p.range_text()}, '
+                             f'got {_show(value)}')
+        return list(value)
     if p.auto and isinstance(value, str):
         if value != 'auto':
             raise ParamError(f"{source}: {p.name}: must be a number or 'auto', "

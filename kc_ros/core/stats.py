@@ -6,6 +6,7 @@ No ROS import: `report` returns the ordered key-values that
 """
 
 import math
+import time
 
 import numpy as np
 
@@ -33,6 +34,7 @@ class FrameStats:
         self.dropped = dict.fromkeys(REASONS, 0)
         self.last, self._seq, self.reported = None, None, (0, 0)   # (drops, errors) reported
         self.res_max, self.ms_sum, self.ms_max = [0.0] * 3, 0.0, 0.0
+        self.window = Window(0)   # the frames since the last report
 
     def sequence(self, seq):
         """
@@ -59,19 +61,53 @@ class FrameStats:
         self.not_converged += not est.converged
         self.restarts += bool(est.restarted)
         self.ms_sum, self.ms_max = self.ms_sum + ms, max(self.ms_max, ms)
+        self.window.frame(bool(est.converged), ms)
 
-    def report(self, period):
-        """Ordered statistics for `diagnostics_from_stats` (level, message, key-values)."""
+    def latency(self, ms):
+        """Account a frame's latency (receive time minus its stamp, ms; None: unknown)."""
+        if ms is not None:
+            self.window.latencies.append(float(ms))
+
+    def report(self, period, min_converged=0.95, max_dropped=0.05):
+        """
+        Ordered statistics for `diagnostics_from_stats` (level, message, key-values).
+
+        The level judges the frames since the last report (the period): STALE without a
+        frame received; ERROR for an internal error, or when frames were processed and none
+        converged; WARN when the converged share of the
+        estimates is under `min_converged` or the dropped share of the frames received over
+        `max_dropped`; else OK.
+
+        """
         n_drop, n_err = sum(self.dropped.values()), self.dropped['internal_error']
         new_drop, new_err = n_drop - self.reported[0], n_err - self.reported[1]
         self.reported = (n_drop, n_err)
-        level, message = 'OK', 'processing' if self.received else 'waiting for markers'
-        if new_err or new_drop:
-            level = 'ERROR' if new_err else 'WARN'
-            message = f'{new_drop} frame(s) dropped in the last {period:g} s ({new_err} internal)'
+        win, self.window = self.window, Window(self.received)
+        seconds = max(win.elapsed(), 1e-9)
+        received = self.received - win.received_before
+        win_n, win_ok = len(win.ms), win.converged
+        share = win_ok / win_n if win_n else math.nan
+        dropped_share = min(new_drop / received, 1.0) if received else 0.0
+        level, message = _level(received, new_drop, new_err, win_n, win_ok, period)
+        if level == 'STALE' and not self.received:
+            message = 'waiting for markers'
+        if level == 'OK' and win_n and share < min_converged:
+            level, message = 'WARN', (f'{100 * share:.1f}% of {win_n} frame(s) converged in '
+                                      f'the last {seconds:.3g} s (< {100 * min_converged:g}%)')
+        elif level == 'OK' and dropped_share > max_dropped:
+            level, message = 'WARN', (f'{new_drop} frame(s) dropped in the last {seconds:.3g} s'
+                                      f' ({100 * dropped_share:.1f}% > {100 * max_dropped:g}%)')
         stats = {'level': level, 'message': message, 'frames_received': self.received,
                  'frames_published': self.published, 'frames_dropped': n_drop,
                  'frames_missed': self.missed}
+        stats.update({'period.seconds': f'{seconds:.3f}',
+                      'input_rate_hz': f'{received / seconds:.3f}',
+                      'period.frames': received, 'period.estimates': win_n,
+                      'period.converged_pct': f'{100 * share:.1f}',
+                      'period.dropped': new_drop,
+                      'step_ms.mean': _mean(win.ms), 'step_ms.p99': _p99(win.ms),
+                      'latency_ms.mean': _mean(win.latencies),
+                      'latency_ms.p99': _p99(win.latencies)})
         stats.update({f'dropped.{k}': v for k, v in self.dropped.items()})
         res, its, ms, n_rec, n_unr = self.last or ((math.nan,) * 3, 0, math.nan, 0, 0)
         for i, kind in enumerate(('position', 'velocity', 'acceleration')):
@@ -87,6 +123,42 @@ class FrameStats:
                       'smoother_restarts': self.restarts,
                       'parameter_changes': self.changes})
         return stats
+
+
+class Window:
+    """The frames of one /diagnostics period: counts and per-frame times."""
+
+    def __init__(self, received_before, clock=time.monotonic):
+        self.clock, self.start = clock, clock()
+        self.received_before = received_before   # frames received before the period
+        self.converged, self.ms, self.latencies = 0, [], []
+
+    def frame(self, converged, ms):
+        self.converged += converged
+        self.ms.append(float(ms))
+
+    def elapsed(self):
+        return self.clock() - self.start
+
+
+def _level(received, new_drop, new_err, n_est, n_converged, period):
+    """Level and message from the period's counts, before the share limits."""
+    if new_err:
+        return 'ERROR', (f'{new_drop} frame(s) dropped in the last {period:g} s '
+                         f'({new_err} internal)')
+    if not received:
+        return 'STALE', 'no frame received in the last period'
+    if n_est and not n_converged:
+        return 'ERROR', f'none of {n_est} frame(s) converged in the last period'
+    return 'OK', 'processing'
+
+
+def _mean(values):
+    return f'{np.mean(values):.3f}' if values else 'nan'
+
+
+def _p99(values):
+    return f'{np.percentile(values, 99):.3f}' if values else 'nan'
 
 
 def tuning_report(pipeline):

@@ -244,7 +244,9 @@ class Stream:
         """The /diagnostics key-values now: statistics, model, method, lag, 'auto', recovery."""
         pipe = self.pipeline
         self._since = 0
-        stats = self.stats.report(pipe.params['diagnostics_period'])
+        stats = self.stats.report(pipe.params['diagnostics_period'],
+                                  pipe.params['diagnostics.min_converged'],
+                                  pipe.params['diagnostics.max_dropped'])
         stats.update(model=pipe.model.name, method=pipe.params['method'])
         stats.update(tuning_report(pipe))
         stats.update(recovery_report(pipe, self.stats.stamp_restarts))

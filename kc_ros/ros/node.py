@@ -20,6 +20,7 @@ import gc
 import math
 import os
 from pathlib import Path
+import signal
 import sys
 import traceback
 from types import MappingProxyType
@@ -32,7 +33,9 @@ from rclpy.exceptions import InvalidParameterValueException as ValueRefused
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, PointCloud2
 from trajectory_msgs.msg import JointTrajectory
@@ -44,12 +47,18 @@ from kc_ros.core.pipeline import Pipeline
 from kc_ros.core.stream import Stream
 from kc_ros.core.yaml_files import load_yaml_file, short_repr
 from kc_ros.ros.conversions import (cloud_from_points, descriptors, diagnostics_from_stats,
-                                    joint_state_from_estimate, markers_from_cloud,
+                                    joint_state_from_estimate, stamp_to_ns,
                                     stamp_to_sec, trajectory_from_estimate)
+from kc_ros.ros.inputs import MarkerInput
+from kc_ros.ros.views import TOPICS as VIEW_TOPICS, ViewBuilder
 
 # The /diagnostics timer runs at most every MIN_TICK; with a period shorter than IDLE it
 # publishes only after frames came in (at most once per frame), else every IDLE seconds.
 MIN_TICK, IDLE = 1e-3, 0.1
+# qos_overrides.<topic>.<publisher|subscription>.<policy> of every topic (read at start);
+# with_default_policies() would leave durability out
+_QOS_OVERRIDES = QoSOverridingOptions([QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY,
+                                       QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH])
 USAGE = 'usage: kc_node [--debug] --ros-args [--params-file FILE] [-p NAME:=VALUE ...]'
 
 
@@ -78,6 +87,8 @@ class KcNode(Node):
             self._model = _load_model(self._params.model_path())
             pipeline = Pipeline(self._model, self._params, background_tuning=True)
             pipeline.warm_up()
+            self._input = MarkerInput(self._params)   # input.*: the subscription's type
+            self._input.check(self._model)
         except BaseException:
             self.destroy_node()
             raise
@@ -90,16 +101,25 @@ class KcNode(Node):
                             durability=DurabilityPolicy.VOLATILE)
         qos_out = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
-        self._pub = {name: self.create_publisher(kind, name, qos_out) for name, kind in (
+        self._pub = {name: self.create_publisher(kind, name, qos_out,
+                                                 qos_overriding_options=_QOS_OVERRIDES)
+                     for name, kind in (
             ('consistent/markers', PointCloud2), ('consistent/velocities', PointCloud2),
             ('consistent/accelerations', PointCloud2),
             ('consistent/coordinates', JointTrajectory), ('joint_states', JointState),
             ('/diagnostics', DiagnosticArray))}
-        self._sub = self.create_subscription(PointCloud2, 'markers', self._on_markers, qos_in)
+        self._pub.update((name, self.create_publisher(
+                          kind, name, qos_out, qos_overriding_options=_QOS_OVERRIDES))
+                         for name, kind in VIEW_TOPICS)   # kc_ros.ros.views
+        self._views = None   # the ViewBuilder of the model last published
+        self._sub = self.create_subscription(self._input.msg_class, 'markers',
+                                             self._on_markers, qos_in,
+                                             qos_overriding_options=_QOS_OVERRIDES)
         self._timer, self._idle_ticks = self._diagnostics_timer(self._params['diagnostics_period'])
         # releases the frames held for 'auto' when its background search ends between frames
         self._collector = self.create_timer(0.05, self._collect)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._warn_unknown()   # after the entities: their qos_overrides.* are declared now
         self.get_logger().info(f'model {self._params.model_path()}, method '
                                f'{self._params["method"]}, input {self._sub.topic_name}')
 
@@ -108,15 +128,26 @@ class KcNode(Node):
         values = {}
         for name, desc in descriptors().items():
             try:
-                values[name] = self.declare_parameter(name, PARAMS[name].default, desc).value
+                default = PARAMS[name].default
+                if default == []:   # an empty list has no ROS type: declared typed, then set
+                    default = Parameter.Type.STRING_ARRAY
+                values[name] = self.declare_parameter(name, default, desc).value
+                if values[name] is None:
+                    self.set_parameters([Parameter(name, default, [])])
+                    values[name] = []
             except ParameterException as exc:
                 raise self._declare_error(name, exc) from None
         source = self.get_fully_qualified_name()
-        unknown = sorted(n for n in self._parameter_overrides if not self.has_parameter(n))
-        if unknown:   # rclpy ignores them; load_params refuses them
-            raise ParamError(f'{source}: unknown parameter {short_repr(unknown[0])} '
-                             f'(known: {", ".join(SPEC)})')
+        if 'model' not in self._parameter_overrides:   # the table's default is kc_bag's
+            raise ParamError("parameter 'model' is required (e.g. -p model:=config/fourbar.yaml)")
         return Params(MappingProxyType(validate(values, source)), source, params_dir)
+
+    def _warn_unknown(self):
+        """Warn once of the overrides no parameter takes (a shared ``/**`` file has others')."""
+        unknown = sorted(n for n in self._parameter_overrides if not self.has_parameter(n))
+        if unknown:   # rclpy ignores them (load_params, kc_bag's reader, refuses them)
+            self.get_logger().warning(f'ignoring {len(unknown)} undeclared parameter(s): '
+                                      f'{short_repr(", ".join(unknown), 500)}')
 
     def _declare_error(self, name, exc):
         """The ParamError for an override rclpy refused (a float needs a point: 40.0)."""
@@ -132,10 +163,11 @@ class KcNode(Node):
     def _on_markers(self, msg, info):
         stream = self._stream
         try:
-            n_markers = self._model.n_markers
+            stream.stats.latency(_latency_ms(self.get_clock().now().nanoseconds, msg))
+            model, convert = self._model, self._input.markers
             stream.stats.sequence(info.get('publication_sequence_number'))
             step = stream.push_message(msg, lambda m: (
-                stamp_to_sec(m.header.stamp), markers_from_cloud(m, n_markers)), msg.header)
+                stamp_to_sec(m.header.stamp), convert(m, model)), msg.header)
         except Exception as exc:   # the stream catches its own; this is a bug around it
             step = stream.refuse('internal_error', repr(exc), getattr(msg, 'header', None))
         self._publish(step)
@@ -172,7 +204,14 @@ class KcNode(Node):
                 ('consistent/velocities', cloud_from_points(est.point_velocities, header)),
                 ('consistent/accelerations', cloud_from_points(est.point_accelerations, header)),
                 ('joint_states', joint_state_from_estimate(est, model, header)),
-                ('consistent/coordinates', trajectory_from_estimate(est, model, header))]
+                ('consistent/coordinates', trajectory_from_estimate(est, model, header))
+                ] + self._view_messages(est, model, header)
+
+    def _view_messages(self, est, model, header):
+        """The views of an estimate (`kc_ros.ros.views`); a new model starts a new builder."""
+        if self._views is None or self._views.model is not model:
+            self._views = ViewBuilder(model)
+        return self._views.messages(est, header)
 
     def _drop(self, drop):
         """Log a dropped frame: a warning per reason at most once a second."""
@@ -225,6 +264,8 @@ class KcNode(Node):
                 _load_model(params.model_path())
             pipeline = Pipeline(model, params, background_tuning=True)
             pipeline.warm_up()
+            inputs = MarkerInput(params)
+            inputs.check(model)
             if params['diagnostics_period'] != self._params['diagnostics_period']:
                 timer = self._diagnostics_timer(params['diagnostics_period'])   # the last step
         except Exception as exc:   # a KcError says why; anything else is refused as well
@@ -237,7 +278,7 @@ class KcNode(Node):
         if timer is not None:
             self.destroy_timer(self._timer)
             self._timer, self._idle_ticks = timer
-        self._params, self._model = params, model
+        self._params, self._model, self._input = params, model, inputs
         self._stream.restart(pipeline)
         self.get_logger().info(f'parameters changed: {short_repr(changes, 300)}; '
                                f'stream state reset')
@@ -252,6 +293,14 @@ def _load_model(path):
         raise
     except Exception as exc:   # a case the model validation does not foresee
         raise ModelError(f'{path}: not a valid model file ({exc!r})') from exc
+
+
+def _latency_ms(now_ns, msg):
+    """Receive time minus the message's stamp, ms; None without a usable stamp."""
+    try:
+        return (now_ns - stamp_to_ns(msg.header.stamp)) * 1e-6
+    except (AttributeError, TypeError, ValueError):
+        return None
 
 
 def _clip(text, limit=500):
@@ -305,15 +354,30 @@ def main(argv=None):
     except KcError as exc:
         return _fail(exc, exc, debug, 2)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        _ignore_signals()
     except Exception as exc:
         if rclpy.ok():   # else a signal came while the node was being built
             return _fail(f'{type(exc).__name__}: {exc}', exc, debug, 1, running)
     finally:
+        _clean_up(node)
+    return 0
+
+
+def _ignore_signals():
+    """From now on SIGINT and SIGTERM do nothing (ros2 launch repeats the terminal's)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+
+
+def _clean_up(node):
+    """Destroy the node and shut rclpy down, deaf to a further Ctrl-C or SIGTERM."""
+    try:
+        _ignore_signals()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    except KeyboardInterrupt:   # came before the signals were ignored: the end all the same
+        rclpy.try_shutdown()
 
 
 def _fail(message, exc, debug, status, running=False):

@@ -597,7 +597,7 @@ def test_info_lists_topics_counts_and_rates(capsys, fourbar_bags):
     d = json.loads(out)
     assert d['topics']['/markers'] == {'type': 'sensor_msgs/msg/PointCloud2', 'count': 201,
                                        'rate_hz': 100.0, 'qos': 'reliable/volatile'}
-    assert d['message_count'] == 201 * 10 + 2
+    assert d['message_count'] == 201 * 14 + 2   # 10 topics, 4 views
 
 
 def test_info_reports_a_truncated_file(tmp_path, capsys, fourbar_bags):

@@ -18,7 +18,7 @@ from kc_ros.core.yaml_files import load_yaml_file
 from kc_ros.ros.conversions import descriptor_range_text, descriptors
 
 PARAMS_FILE = Path(__file__).resolve().parents[2] / 'config' / 'kc_node.yaml'
-NUMBERS = [p for p in TABLE if p.type is not str]
+NUMBERS = [p for p in TABLE if p.type in (int, float)]
 BOUNDED = [p for p in NUMBERS if p.low is not None or p.high is not None]
 # Where gamma and beta are used (cutoff_hz 0): their lower bounds are the stability region's,
 # beta's at gamma = 1/2; gamma's upper bound is stable with beta at its upper bound.
@@ -52,7 +52,7 @@ def outside(bound, direction):
 def test_rows_are_well_formed():
     assert len(PARAMS) == len(TABLE) and list(PARAMS) == [p.name for p in TABLE]
     for p in TABLE:
-        assert p.type in (str, int, float), p.name
+        assert p.type in (str, int, float, list), p.name
         assert isinstance(p.default, p.type) or (p.auto and p.default == 'auto'), p.name
         assert not (p.auto and p.type is not float), p.name
         assert not (p.choices and p.type is not str), p.name
@@ -68,7 +68,7 @@ def test_the_names_made_from_the_table():
     assert AUTO == ('smoother.cutoff_hz', 'kalman.measurement_noise', 'kalman.process_noise')
     assert PARAMS['method'].choices == params.METHODS
     assert PARAMS['tuning.frames'].low == MIN_TUNING_FRAMES
-    assert [p.name for p in TABLE if p.read_only] == ['qos_depth']
+    assert [p.name for p in TABLE if p.read_only] == ['input.type', 'qos_depth']
 
 
 def test_defaults_are_valid():
@@ -144,8 +144,10 @@ def test_hostile_values_are_refused_with_the_name(p):
 
 @pytest.mark.parametrize('name', [p.name for p in TABLE if p.type is str])
 def test_hostile_strings_are_refused_with_the_name(name):
-    for value in ('', None, 5, True, ['kcp'], 'x' * 100000):
-        message = refusal(name, value) if name != 'model' or value != 'x' * 100000 else None
+    for value in ('' if not PARAMS[name].empty else [''], None, 5, True, ['kcp'],
+                  'x' * 100000):
+        message = refusal(name, value) if name not in ('model', 'input.mapping_file') \
+            or value != 'x' * 100000 else None
         if message is not None:
             assert message.startswith(f'<parameters>: {name}: ') and len(message) < 400
 

@@ -25,7 +25,9 @@ FLAT = {'model': 'fourbar.yaml', 'method': 'kc', 'smoother.gamma': 2.0, 'smoothe
         'calibration.frames': 10, 'qos_depth': 5, 'diagnostics_period': 2.0,
         'smoother.lag_frames': 0, 'kalman.measurement_noise': 'auto',
         'kalman.process_noise': 'auto', 'tuning.frames': 100,
-        'input.max_distance': 0.0, 'input.max_stamp_jump': 1.0, 'input.stamp_jump_frames': 10}
+        'input.max_distance': 0.0, 'input.max_stamp_jump': 1.0, 'input.stamp_jump_frames': 10,
+        'diagnostics.min_converged': 0.95, 'diagnostics.max_dropped': 0.05,
+        'input.type': 'pointcloud', 'input.marker_names': [], 'input.mapping_file': ''}
 
 
 class _Dumper(yaml.SafeDumper):
@@ -173,7 +175,7 @@ BAD = [
     ({'smoother.gama': 3.5}, r"unknown parameter 'smoother\.gama' \(known: model, method"),
     ({'colour': 'red'}, r"unknown parameter 'colour'"),
     ({'method': 'fast'}, r"method: must be one of kcp, kc, raw, ekf, got 'fast'"),
-    ({'method': 5}, r'method: must be a non-empty string, got 5'),
+    ({'method': 5}, r'method: must be one of kcp, kc, raw, ekf, got 5'),
     ({'model': ''}, r"model: must be a non-empty string, got ''"),
     ({'model': None}, r'model: must be a non-empty string, got None'),
     ({'smoother.gamma': 0.4}, r'smoother\.gamma: 0\.4 is outside the stability region'),

@@ -388,7 +388,11 @@ def test_stream_matches_offline_pipeline(shared, trial, dtype):
     assert after['frames_received'] - before['frames_received'] == len(frames)
     assert after['frames_dropped'] == before['frames_dropped']
     assert after['smoother_restarts'] - before['smoother_restarts'] == 1
-    assert after['level'] == b'\x00'   # OK
+    during = [d for d in shared.diagnostics
+              if before['stamp_ns'] < d['stamp_ns'] <= after['stamp_ns']]
+    # OK in each period with frames; STALE in one without (the stream may have ended)
+    assert any(d['period.frames'] for d in during)
+    assert all(d['level'] == (b'\x00' if d['period.frames'] else b'\x03') for d in during)
     last = offline(frames)[stamp_to_ns(frames[-1].header.stamp)]
     for key, value in (('position', last.residual), ('velocity', last.velocity_residual),
                        ('acceleration', last.acceleration_residual)):
@@ -667,7 +671,6 @@ def test_set_parameters_rejected(shared, trial, name, value, says):
     ('smoother.beta:=1.0', 'smoother.beta: 1.0 is outside the stability region'),
     ('projection.penalty:=-1.0', 'projection.penalty: must be in (0, 1e12], got -1.0'),
     ('qos_depth:=2.5', 'qos_depth: must be of type int, got 2.5'),
-    ('smoother.gama:=1.0', "unknown parameter 'smoother.gama'"),
     ('model:=missing.yaml', "model: 'missing.yaml' not found"),
 ])
 def test_invalid_parameters_refused_at_start(tmp_path, override, says):

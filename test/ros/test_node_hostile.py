@@ -80,8 +80,10 @@ def hostile_values(folder):
     """(name, value) of every parameter set to values it must refuse."""
     out = []
     for p in TABLE:
-        if p.type is str:
-            values = ['', HUGE, 5, 1.5, True, ['kcp']]
+        if p.type is list:   # names: repeated, empty, of no model marker; other types
+            values = [['P1', 'P1'], [''], ['X9'], 'P1', 5, [1.5]]
+        elif p.type is str:
+            values = ['' if not p.empty else 'missing.yaml', HUGE, 5, 1.5, True, ['kcp']]
             values += bad_model_files(folder) + [HUGE + '.yaml', '/dev/zero'] \
                 if p.name == 'model' else ['kcpx', 'KCP']
         else:
@@ -217,7 +219,8 @@ def node_here():
     """A KcNode in this process (its own context and domain), for its callbacks."""
     context = Context()
     rclpy.init(context=context, domain_id=new_domain())
-    node = kc_node.KcNode(context=context)
+    node = kc_node.KcNode(context=context,
+                          parameter_overrides=[Parameter('model', value='fourbar.yaml')])
     try:
         yield node
     finally:
