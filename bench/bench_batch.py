@@ -1,13 +1,13 @@
 """
 Many trials: ``kc_bag process IN... -o DIR`` serial, with ``--jobs N`` and on a dask
 LocalCluster, on generated four-bar trials; prints the wall times and the speed-up, and
-checks that the outputs are the same files.
+checks that the outputs are the same (every /consistent message byte for byte; the
+/diagnostics messages carry wall-clock step times and differ from run to run).
 
     python bench/bench_batch.py [--trials 8] [--duration 20] [--jobs 2]
 """
 
 import argparse
-import filecmp
 from pathlib import Path
 import sys
 import tempfile
@@ -17,6 +17,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kc_ros.bag.batch import expand_inputs, run_batch  # noqa: E402
 from kc_ros.bag.cli import main as kc_bag  # noqa: E402
+from kc_ros.io.bagio import BagReader  # noqa: E402
+
+
+def consistent(path):
+    """The /consistent messages of a processed bag: (topic, log time, bytes)."""
+    return [(t, log, bytes(d)) for t, d, log, _ in BagReader(path).messages(decode=False)
+            if t.startswith('/consistent')]
 
 
 def main(argv=None):
@@ -52,7 +59,7 @@ def main(argv=None):
               f'({rows[0][2]} frames in all)')
         print(f'{"run":<18} {"wall s":>8} {"frames/s":>10} {"speed-up":>9} same files')
         for label, wall, frames, out in rows:
-            same = all(filecmp.cmp(rows[0][3] / p.name, out / p.name, shallow=False)
+            same = all(consistent(rows[0][3] / p.name) == consistent(out / p.name)
                        for p in inputs)
             print(f'{label:<18} {wall:8.2f} {frames / wall:10.0f} {base / wall:9.2f} {same}')
 

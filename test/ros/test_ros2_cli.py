@@ -89,6 +89,12 @@ def test_topic_list_shows_the_namespaced_topics(graph):
 def test_node_list(graph):
     status, text = graph['first']['nodes']
     assert status == 0, text
+    for _ in range(3):   # on a loaded machine the node's graph entry can come after 3 s
+        if NODE in text.split():
+            break
+        status, text = run_all({'nodes': ['node', 'list', '--no-daemon', '--spin-time',
+                                          '6']}, graph['env'])['nodes']
+        assert status == 0, text
     assert NODE in text.split(), text
 
 
