@@ -31,7 +31,7 @@ setup(
     ],
     extras_require={
         'test': ['pytest>=7', 'mcap-ros2-support>=0.5', 'flake8>=6', 'hypothesis>=6',
-                 'ezc3d>=1.5',
+                 'ezc3d>=1.5', 'pytest-xdist>=3',
                  'dask[distributed]>=2024.1'],
         'cluster': ['dask[distributed]>=2024.1'],
     },

@@ -19,4 +19,6 @@ if [ -f "$ROS2_TOOLS/setup.sh" ] && [ ! -f "$VENV/.kc_ros2_tools" ]; then
   touch "$VENV/.kc_ros2_tools"
   source "$ROOT/tools/env.sh"   # again: now with the workspace
 fi
-python -m pytest -q "$@"
+# Two workers (pytest-xdist), each test file on one of them: the DDS tests of a file keep
+# their domains to themselves. KC_TEST_WORKERS=0 runs everything in this process.
+python -m pytest -q -n "${KC_TEST_WORKERS:-2}" --dist loadfile "$@"
