@@ -79,7 +79,7 @@ def run_one(in_path, out_path, options):
                     input_topic=options.get('input_topic', '/markers'),
                     force=options.get('force', False), progress=False,
                     zero_lag=options.get('zero_lag', False), start=options.get('start'),
-                    end=options.get('end'))
+                    end=options.get('end'), views=options.get('views', False))
         internal = s.dropped.get('internal_error', 0)
         return Outcome(str(in_path), str(out_path), not internal, s.frames_in, s.frames_out,
                        s.not_converged, sum(s.dropped.values()),
@@ -176,7 +176,8 @@ def run(args):
     inputs = expand_inputs(args.paths)
     options = {'params': args.params, 'overrides': list(args.param), 'model': args.model,
                'input_topic': args.input_topic, 'force': args.force,
-               'zero_lag': args.zero_lag, 'start': args.start, 'end': args.end}
+               'zero_lag': args.zero_lag, 'start': args.start, 'end': args.end,
+               'views': args.views}
     jobs = args.jobs or 1
     show = args.progress if args.progress is not None else sys.stderr.isatty()
 

@@ -69,6 +69,9 @@ def _parser():
     p.add_argument('--input-topic', default='/markers', help='PointCloud2 topic (/markers)')
     p.add_argument('--zero-lag', action='store_true',
                    help='smooth the whole trial both ways (RTS) before the projection')
+    p.add_argument('--views', action='store_true',
+                   help='also write the views for RViz/Foxglove (consistent/skeleton, poses, '
+                   'joint_states, joint_accelerations)')
     p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                    help='override one parameter (ROS style, e.g. -p method:=ekf); repeatable')
     p.add_argument('--force', action='store_true', help='overwrite OUT')

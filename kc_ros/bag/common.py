@@ -27,6 +27,8 @@ OUTPUT_TOPICS = {'/consistent/markers': CLOUD, '/consistent/velocities': CLOUD,
                  '/consistent/poses': 'geometry_msgs/msg/PoseArray',
                  '/consistent/joint_states': JOINT_STATE,
                  '/consistent/joint_accelerations': 'std_msgs/msg/Float64MultiArray'}
+VIEW_TOPICS = ('/consistent/skeleton', '/consistent/poses', '/consistent/joint_states',
+               '/consistent/joint_accelerations')
 TRUTH_TOPICS = {'/truth/markers': CLOUD, '/truth/velocities': CLOUD,
                 '/truth/accelerations': CLOUD, '/truth/coordinates': TRAJECTORY}
 NODE_NAME = 'kc_node'

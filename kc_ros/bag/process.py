@@ -12,8 +12,8 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 
-from kc_ros.bag.common import (INPUT_TOPIC, NODE_NAME, OUTPUT_TOPICS, absolute_topic,
-                               as_model, as_params, Progress)
+from kc_ros.bag.common import (absolute_topic, as_model, as_params, INPUT_TOPIC, NODE_NAME,
+                               OUTPUT_TOPICS, Progress, VIEW_TOPICS)
 from kc_ros.bag.input_checks import LogOrder, no_frames, NoFramesError
 from kc_ros.core.errors import BagError
 from kc_ros.core.pipeline import Pipeline
@@ -123,7 +123,7 @@ class ProcessSummary:
 
 
 def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC, force=False,
-            progress=None, zero_lag=False, start=None, end=None):
+            progress=None, zero_lag=False, start=None, end=None, views=False):
     """
     Run the node's pipeline over every frame of a bag and write the outputs beside the input.
 
@@ -152,6 +152,10 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         messages). The output then holds only that window: its frames, their outputs and
         the messages of other topics logged from its first frame up to the next frame
         after it (`kc_ros.io.mocap_trial.FrameWindow.messages`).
+    views : bool
+        Also write the node's views (`kc_ros.ros.views`: consistent/skeleton, poses,
+        joint_states, joint_accelerations); off by default: they cost more per frame
+        than the pipeline.
 
     Returns
     -------
@@ -190,7 +194,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         raise NoFramesError(no_frames(in_path, input_topic, topics))
     window.check(topics[input_topic].message_count)   # frame:N now, seconds when read
     run = _Run(model, params, input_topic, zero_lag=zero_lag,
-               kind=kinds[topics[input_topic].msg_type])
+               kind=kinds[topics[input_topic].msg_type], views=views)
     summary = run.summary
     lag = params['smoother.lag_frames']
     summary.lag = 'zero-lag (whole trial smoothed)' if zero_lag else (
@@ -204,7 +208,8 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
             if topic not in OUTPUT_TOPICS:
                 writer.add_channel(topic, reader.channel_info(topic))
         for topic, msg_type in OUTPUT_TOPICS.items():
-            writer.add_topic(topic, msg_type, depth=params['qos_depth'])
+            if views or topic not in VIEW_TOPICS:
+                writer.add_topic(topic, msg_type, depth=params['qos_depth'])
         write = writer.write_serialized
         log_ns = 0
         order = LogOrder(in_path, input_topic, reader.summary()['indexed'])
@@ -250,13 +255,15 @@ class _Run:
 
     """
 
-    def __init__(self, model, params, input_topic, zero_lag=False, kind=POINTCLOUD):
+    def __init__(self, model, params, input_topic, zero_lag=False, kind=POINTCLOUD,
+                 views=False):
         self.model = model
         self.input = MarkerInput(params, kind)   # the topic's type decides, not input.type
         self.input.check(model)
         self.stream = Stream(Pipeline(model, params, zero_lag=zero_lag), clock=_stamp_ns)
         self.encoder = FrameEncoder(model)
-        self.views = ViewBuilder(model)   # skeleton, poses, joint_states, accelerations
+        # skeleton, poses, joint_states, accelerations (kc_bag process --views)
+        self.views = ViewBuilder(model) if views else None
         self.summary = ProcessSummary('', '', input_topic)
         self.input_topic = input_topic
         self._last_log = 0   # log ns of the last frame with outputs
@@ -320,9 +327,10 @@ class _Run:
                     ('/consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd),
                      at),
                     ('/joint_states', enc.joint_state(head, est.q, est.qd), at)]
-            header = Header(stamp=stamp_from_ns(est.tag[0]), frame_id=est.tag[1])
-            out += [(absolute_topic(topic), serialize(msg), at)
-                    for topic, msg in self.views.messages(est, header)]
+            if self.views is not None:
+                header = Header(stamp=stamp_from_ns(est.tag[0]), frame_id=est.tag[1])
+                out += [(absolute_topic(topic), serialize(msg), at)
+                        for topic, msg in self.views.messages(est, header)]
             self._last_log = max(self._last_log, at)
             if item.diagnostics is not None:
                 out.append(('/diagnostics', self._diagnostics(item.diagnostics, est.tag), at))
@@ -396,8 +404,8 @@ def run(args):
     try:
         summary = process(args.input, args.output, params=params, model=args.model,
                           input_topic=args.input_topic, force=args.force,
-                          progress=args.progress, zero_lag=args.zero_lag, start=args.start,
-                          end=args.end)
+                          progress=args.progress, zero_lag=args.zero_lag, views=args.views,
+                          start=args.start, end=args.end)
     except NoFramesError as exc:
         print(f'kc_bag process: error: {exc}', file=sys.stderr)
         return 1

@@ -24,7 +24,7 @@ import yaml
 from kc_ros import load_model, load_params, Pipeline
 from kc_ros.bag import main
 from kc_ros.bag import plot as plotting
-from kc_ros.bag.common import OUTPUT_TOPICS, Progress
+from kc_ros.bag.common import OUTPUT_TOPICS, Progress, VIEW_TOPICS
 from kc_ros.core.errors import FrameError
 from kc_ros.core.model import calibrate, save_model
 from kc_ros.core.params import config_path, parse_override
@@ -275,7 +275,7 @@ def test_process_copies_every_input_topic_unchanged(fourbar_bags):
     for topic, channel in channels_in.items():
         assert channels_out[topic].metadata == channel.metadata
         assert channels_out[topic].message_encoding == 'cdr'
-    assert set(channels_out) == set(channels_in) | set(OUTPUT_TOPICS)
+    assert set(channels_out) == set(channels_in) | (set(OUTPUT_TOPICS) - set(VIEW_TOPICS))
 
 
 def test_process_writes_node_diagnostics_about_once_a_second(fourbar_bags):
@@ -597,7 +597,7 @@ def test_info_lists_topics_counts_and_rates(capsys, fourbar_bags):
     d = json.loads(out)
     assert d['topics']['/markers'] == {'type': 'sensor_msgs/msg/PointCloud2', 'count': 201,
                                        'rate_hz': 100.0, 'qos': 'reliable/volatile'}
-    assert d['message_count'] == 201 * 14 + 2   # 10 topics, 4 views
+    assert d['message_count'] == 201 * 10 + 2
 
 
 def test_info_reports_a_truncated_file(tmp_path, capsys, fourbar_bags):

@@ -39,6 +39,8 @@ def test_serial_and_pool_equal_one_run_per_trial(trials, tmp_path, capsys):
     assert main(['process', str(trials), '-o', str(tmp_path / 'serial')]) == 0
     assert main(['process', str(trials / '*.mcap'), '-o', str(tmp_path / 'pool'),
                  '--jobs', '2']) == 0
+    assert main(['process', str(trials), '-o', str(tmp_path / 'views'), '--views',
+                 '--jobs', '2']) == 0
     table = capsys.readouterr().out
     assert '3 of 3 trials processed' in table
     for bag in sorted(trials.glob('*.mcap')):
@@ -46,6 +48,9 @@ def test_serial_and_pool_equal_one_run_per_trial(trials, tmp_path, capsys):
         assert len(expected) > 0
         assert outputs(tmp_path / 'serial' / bag.name) == expected
         assert outputs(tmp_path / 'pool' / bag.name) == expected
+        with_views = outputs(tmp_path / 'views' / bag.name)
+        assert [m for m in with_views if 'skeleton' in m[0]]        # written with --views
+        assert [m for m in with_views if m[0] in {t for t, _, _ in expected}] == expected
 
 
 def test_local_cluster_gives_the_same_files(trials, tmp_path):

@@ -239,7 +239,7 @@ def test_process_writes_the_views(tmp_path):
     from kc_ros.bag.process import process
     bag, out = tmp_path / 'in.mcap', tmp_path / 'out.mcap'
     fourbar(bag, 'gaussian', duration=0.5)
-    process(bag, out, params=CONFIG / 'kc_node.yaml')
+    process(bag, out, params=CONFIG / 'kc_node.yaml', views=True)
     got = {}
     with open(out, 'rb') as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
