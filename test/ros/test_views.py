@@ -304,14 +304,12 @@ def test_node_publishes_the_views_with_their_types(tmp_path):
             assert len(messages) >= 15, (topic, log.read_text())
             assert all(isinstance(m, types[topic]) for m in messages)
         assert isinstance(got['consistent/skeleton'][0], MarkerArray)
-        # DELETEALL only opens the stream (the first outputs may go out before this
-        # test's subscription is matched on the node's side, so it need not be seen)
-        first_stamp = (t0 // 10**9, 0)
-        for k, arr in enumerate(got['consistent/skeleton']):
-            stamp = (arr.markers[0].header.stamp.sec, arr.markers[0].header.stamp.nanosec)
-            clears = [m.action == Marker.DELETEALL for m in arr.markers]
-            assert not any(clears[1:])
-            assert clears[0] == (stamp == first_stamp), (k, stamp)
+        # DELETEALL opens the node's stream: only in the first array it sent (which this
+        # test may miss, and the node may not get the first clouds, if matching is late)
+        for arr in got['consistent/skeleton'][1:]:
+            assert not any(m.action == Marker.DELETEALL for m in arr.markers)
+        assert not any(m.action == Marker.DELETEALL
+                       for m in got['consistent/skeleton'][0].markers[1:])
         assert all(m.header.frame_id == 'world' for m in got['consistent/skeleton'][-1].markers)
         assert isinstance(got['consistent/poses'][0], PoseArray)
         js = got['consistent/joint_states'][-1]
