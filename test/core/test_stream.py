@@ -11,26 +11,14 @@ import time
 import numpy as np
 import pytest
 
-from kc_ros import FrameError, load_model, load_params, Pipeline
+from kc_ros import FrameError, load_params, Pipeline
 from kc_ros.core.params import config_path
 from kc_ros.core.stats import FrameStats, recovery_report, tuning_report
 from kc_ros.core.stream import Stream
-from kc_ros.studies.benchmark import make_fourbar_trial
 
 FIELDS = ('t', 'q', 'qd', 'qdd', 'points', 'point_velocities', 'point_accelerations',
           'residual', 'iterations', 'converged', 'point_status')
 NOISES = {'kalman.measurement_noise': 1e-3, 'kalman.process_noise': 10.0}
-
-
-@pytest.fixture(scope='module')
-def fourbar():
-    return load_model(config_path('fourbar.yaml'))
-
-
-@pytest.fixture(scope='module')
-def trial():
-    truth, markers = make_fourbar_trial('gaussian', 0)
-    return truth.t, np.concatenate([markers, np.zeros(markers.shape[:-1] + (1,))], axis=-1)
 
 
 def params(overrides=None):

@@ -10,23 +10,14 @@ about 70 % of the frames converge), or any frame with ``projection.max_iteration
 
 import time
 
-import numpy as np
 import pytest
 from std_msgs.msg import Header
 
 from kc_ros.ros.conversions import cloud_from_points
-from kc_ros.studies.benchmark import make_fourbar_trial
 from test_node import clouds, Graph, new_domain, NodeProcess
 
 OK, WARN, ERROR, STALE = b'\x00', b'\x01', b'\x02', b'\x03'
 PERIOD = 0.3   # s, diagnostics_period
-
-
-@pytest.fixture(scope='module')
-def trial():
-    """Four-bar markers with Gaussian noise, shape (201, 2, 3) (z = 0)."""
-    _, markers = make_fourbar_trial('gaussian')
-    return np.concatenate([markers, np.zeros(markers.shape[:2] + (1,))], axis=2)
 
 
 @pytest.fixture(scope='module')

@@ -38,7 +38,6 @@ from kc_ros.core.errors import FrameError
 from kc_ros.core.params import SPEC
 from kc_ros.ros.conversions import (cloud_from_points, estimate_arrays_from_trajectory,
                                     markers_from_cloud, stamp_from_ns, stamp_to_ns, stamp_to_sec)
-from kc_ros.studies.benchmark import make_fourbar_trial
 
 # lark (under rosidl type support) imports the deprecated sre_parse/sre_constants
 pytestmark = pytest.mark.filterwarnings(
@@ -92,13 +91,6 @@ def stream_start(n_frames):
     for _ in range(n_frames // 100):
         next(_STAMPS)
     return start
-
-
-@pytest.fixture(scope='module')
-def trial():
-    """Four-bar markers with Gaussian noise, shape (201, 2, 3) (z = 0)."""
-    _, markers = make_fourbar_trial('gaussian')
-    return np.concatenate([markers, np.zeros(markers.shape[:2] + (1,))], axis=2)
 
 
 @pytest.fixture(scope='session', autouse=True)

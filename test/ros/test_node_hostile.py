@@ -26,7 +26,6 @@ from kc_ros import load_model, load_params, Pipeline
 from kc_ros.core.params import PARAMS, TABLE
 from kc_ros.core.yaml_files import MAX_BYTES
 from kc_ros.ros import node as kc_node
-from kc_ros.studies.benchmark import make_fourbar_trial
 from test_node import (check_stream, clouds, Graph, new_domain, NodeProcess, offline,
                        PARAMS_FILE, publish_paced, ROOT, stream_start)
 
@@ -38,13 +37,6 @@ FOURBAR = yaml.safe_load((ROOT / 'config' / 'fourbar.yaml').read_text())
 HUGE = 'x' * 100_000
 NUMBERS = [1.0e308, -1.0e308, math.inf, -math.inf, math.nan, 2**62, -2**62, True, HUGE,
            [1.0, 2.0], 'auto ']
-
-
-@pytest.fixture(scope='module')
-def trial():
-    """Four-bar markers with Gaussian noise, shape (201, 2, 3) (z = 0)."""
-    _, markers = make_fourbar_trial('gaussian')
-    return np.concatenate([markers, np.zeros(markers.shape[:2] + (1,))], axis=2)
 
 
 @pytest.fixture(scope='module', autouse=True)
