@@ -270,7 +270,7 @@ def test_a_failing_search_reports_the_held_frames(fourbar, background):
 
 def test_release_after_a_background_search_is_sliced(fourbar, monkeypatch):
     """Held frames come out a slice per push (here one: a zero time budget), in order."""
-    import kc_ros.core.pipeline as pipeline_module
+    import kc_ros.core.pipeline_tuning as pipeline_module
     monkeypatch.setattr(pipeline_module, '_RELEASE_BUDGET_S', 0.0)
     truth, markers = make_fourbar_trial('gaussian', 0)
     m = planar(markers)
