@@ -24,7 +24,10 @@ import logging
 import math
 import time
 
+import numpy as np
+
 from kc_ros.core.errors import FrameError
+from kc_ros.core.estimates import Trajectory
 from kc_ros.core.stamps import StampGuard
 from kc_ros.core.stats import frame_reason, FrameStats, recovery_report, tuning_report
 
@@ -58,6 +61,24 @@ message : str
 tag : object
     The frame's tag; for an internal error of `collect` or `flush`, the tag of the last
     estimate out (else of the last frame pushed; None before any).
+"""
+
+BatchStep = namedtuple('BatchStep', 'outputs tags ms drops diagnostics')
+BatchStep.__doc__ = """
+What one `Stream.push_batch` gave: the `Step` of each frame, joined, as arrays.
+
+Attributes
+----------
+outputs : Trajectory or None
+    The estimates out, one row each, in output order (None when none came out).
+tags : list
+    The tag of each row.
+ms : ndarray, shape (n_rows,)
+    `Output.ms` of each row.
+drops : list of Drop
+    In the order they happened.
+diagnostics : list of (int, dict)
+    /diagnostics key-values due right after the row given (`Output.diagnostics`).
 """
 
 Step = namedtuple('Step', 'outputs drops diagnostics')
@@ -158,6 +179,30 @@ class Stream:
 
         """
         return self.push_message((t, markers), _as_arrays, tag)
+
+    def push_batch(self, t, markers, tags):
+        """
+        Take many frames as arrays; return one `BatchStep`, as `push` of each would.
+
+        Parameters
+        ----------
+        t : ndarray, shape (n,)
+        markers : ndarray, shape (n, n_markers, 3)
+        tags : sequence of n tags
+
+        """
+        ests, ms, drops, diagnostics = [], [], [], []
+        for k in range(len(t)):
+            step = self.push(t[k], markers[k], tags[k])
+            for out in step.outputs:
+                ests.append(out.estimate)
+                ms.append(out.ms)
+                if out.diagnostics is not None:
+                    diagnostics.append((len(ests) - 1, out.diagnostics))
+            drops += step.drops
+        outputs = Trajectory.from_estimates(ests) if ests else None
+        return BatchStep(outputs, [e.tag for e in ests], np.array(ms, float), drops,
+                         diagnostics)
 
     def push_message(self, msg, convert, tag=None):
         """
