@@ -58,6 +58,21 @@
       max_stamp_jump: 1.0       # s; a frame stamped further ahead of the last one is dropped
                                 # (stamp_jump) without moving the clock, in [0.001, 86400]
       stamp_jump_frames: 10     # this many stamp_jump frames in a row restart the stream there
+      labelling: 'off'          # 'off' (quoted: YAML reads off as false): labelled frames in
+                                # model order; repair: labelled, exchanged labels swapped back
+                                # by a clear margin; full: unlabelled clouds (any number of
+                                # points, any order, ghosts), labelled by the prediction and
+                                # the model's distances (README, Unlabelled markers)
+    labelling:                  # input.labelling repair and full
+      gate: 5.0                 # spreads; a point farther from a marker's prediction is not it,
+                                # in [1, 1000]
+      min_spread: 0.005         # m; least spread (per coordinate) of a prediction, in (0, 1000]
+      distance_tolerance: 0.015 # m; a model distance holds within this, in (0, 1000]
+      repair_ratio: 0.5         # repair: exchange labels only at most at this share of the
+                                # cost, in (0, 1)
+      repair_margin: 0.01       # m; and at least this much cheaper, in (0, 1000]
+      reacquire_frames: 10      # full: a marker unseen longer (its body too) is found again by
+                                # the distances alone, in [1, 1e5]
     outliers:
       threshold: 0.0            # m; > 0: a marker farther than this from the consistent model is
                                 # down-weighted (weight (threshold / distance)^2, 0 beyond 3

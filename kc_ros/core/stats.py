@@ -196,9 +196,15 @@ def recovery_report(pipeline, stamp_restarts=0):
     had moved to a new time (`kc_ros.core.stamps.StampGuard`); ``markers.implausible``:
     marker samples treated as missing because no model could place them there;
     ``warm_starts.replaced``: warm starts replaced by the markers' first guess (the last
-    frame had not converged, or was far from the markers).
+    frame had not converged, or was far from the markers). With ``input.labelling`` repair
+    or full, ``labelling.ghosts``, ``labelling.relabelled``, ``labelling.reacquisitions``
+    (`kc_ros.core.labelling.Labeller`).
 
     """
-    return {'resets': str(pipeline.resets + stamp_restarts),
-            'markers.implausible': str(pipeline.implausible_markers),
-            'warm_starts.replaced': str(pipeline.warm_starts_replaced)}
+    out = {'resets': str(pipeline.resets + stamp_restarts),
+           'markers.implausible': str(pipeline.implausible_markers),
+           'warm_starts.replaced': str(pipeline.warm_starts_replaced)}
+    labeller = getattr(pipeline, 'labeller', None)
+    if labeller is not None:
+        out.update({f'labelling.{k}': str(v) for k, v in labeller.counts().items()})
+    return out

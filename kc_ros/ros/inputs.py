@@ -7,7 +7,10 @@ model marker in model order, or, with ``input.marker_names``, the points named b
 mocap4r2_markers``, what the MOCAP4ROS2 drivers for Vicon, OptiTrack, Qualisys and Technaid
 publish), each marker matched by its ``marker_name`` or, when that is empty, by its
 ``marker_index`` through ``input.mapping_file``. A model marker that no point or marker
-gives, or one at exactly (0, 0, 0) (the drivers' occlusion code), is missing (NaN).
+gives, or one at exactly (0, 0, 0) (the drivers' occlusion code), is missing (NaN). With
+``input.labelling: full`` a PointCloud2 is unlabelled: its points are taken as they come,
+any number in any order (``input.marker_names`` is not used), and the pipeline labels them
+(`kc_ros.core.labelling`).
 ``mocap4r2_msgs`` is optional: its class comes from the allow-list of
 `kc_ros.io.bag_types`, imported only when asked for.
 """
@@ -64,6 +67,7 @@ class MarkerInput:
     def __init__(self, params, input_type=None):
         self.kind = input_type or params['input.type']
         self.names = tuple(params['input.marker_names'])
+        self.unlabelled = params['input.labelling'] == 'full'
         self.unknown, self.unknown_total = Counter(), 0
         self._orders = {}   # model marker names -> order of this input
         self.mapping = {}
@@ -92,7 +96,8 @@ class MarkerInput:
         Returns
         -------
         markers : ndarray, shape (model.n_markers, 3)
-            Metres; NaN rows for missing markers.
+            Metres; NaN rows for missing markers. With ``input.labelling: full``, a
+            PointCloud2's points as they come, shape (n_points, 3).
 
         Raises
         ------
@@ -103,6 +108,8 @@ class MarkerInput:
         """
         if self.kind == MOCAP4R2:
             return self._from_mocap4r2(msg, model)
+        if self.unlabelled:     # the points as they come: (width * height, 3)
+            return markers_from_cloud(msg, int(msg.width) * int(msg.height))
         if not self.names:
             return markers_from_cloud(msg, model.n_markers)
         points = markers_from_cloud(msg, len(self.names))

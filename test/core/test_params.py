@@ -27,7 +27,10 @@ FLAT = {'model': 'fourbar.yaml', 'method': 'kc', 'smoother.gamma': 2.0, 'smoothe
         'kalman.process_noise': 'auto', 'tuning.frames': 100,
         'input.max_distance': 0.0, 'input.max_stamp_jump': 1.0, 'input.stamp_jump_frames': 10,
         'diagnostics.min_converged': 0.95, 'diagnostics.max_dropped': 0.05,
-        'input.type': 'pointcloud', 'input.marker_names': [], 'input.mapping_file': ''}
+        'input.type': 'pointcloud', 'input.marker_names': [], 'input.mapping_file': '',
+        'input.labelling': 'off', 'labelling.gate': 5.0, 'labelling.min_spread': 0.005,
+        'labelling.distance_tolerance': 0.015, 'labelling.repair_ratio': 0.5,
+        'labelling.repair_margin': 0.01, 'labelling.reacquire_frames': 10}
 
 
 class _Dumper(yaml.SafeDumper):

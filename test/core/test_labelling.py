@@ -1,0 +1,254 @@
+"""
+Tests of kc_ros.core.labelling (``input.labelling``): labels repaired and clouds labelled.
+
+Oracles: the synthetic chain of rigid bodies (`kc_ros.studies.synthetic`, 40 markers on 8
+bodies with distinct shapes, joint centres shared) and the measured gait trial with their
+true labels; the labelled run of the same markers (``input.labelling off``), which a frame
+labelled right must reproduce.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kc_ros import config_path, load_model, load_params, Pipeline
+from kc_ros.core.errors import FrameError, ParamError
+from kc_ros.core.params import validate
+from kc_ros.studies.synthetic import chain_model, chain_trial
+
+ROOT = Path(__file__).resolve().parents[2]
+GAIT = ROOT.parent / 'shared' / 'data' / 'opensim_gait2392_subject01_walk1.trc'
+needs_gait = pytest.mark.skipif(not GAIT.is_file(), reason=f'the measured trial {GAIT} is '
+                                'absent')
+# 1 mm noise: distances hold to 5 mm (the chain's bodies have rings of markers alike).
+CHAIN_PARAMS = {'smoother.cutoff_hz': 6.0, 'outliers.threshold': 0.015,
+                'labelling.distance_tolerance': 0.005}
+
+
+@pytest.fixture(scope='module')
+def chain():
+    """(model, params, t, markers (60, 35, 3)): 5 bodies of 7 markers, 1 mm noise."""
+    t, markers = chain_trial(duration=0.59, rate=100.0, noise=0.001, n_bodies=5, per_body=7)
+    return chain_model(5, 7), load_params(None, CHAIN_PARAMS), t, markers
+
+
+def push_all(model, params, t, frames, mode):
+    """Every frame pushed: (points by frame, labels by frame, the pipeline)."""
+    pipe = Pipeline(model, params.replace({'input.labelling': mode}))
+    points, labels = {}, {}
+    for k in range(len(t)):
+        try:
+            out = pipe.push(t[k], frames[k], tag=k)
+        except FrameError:
+            out = []
+        if pipe.labeller is not None:
+            labels[k] = pipe.labeller.labels.copy()
+        points.update({e.tag: e.points for e in out})
+    return points, labels, pipe
+
+
+@pytest.fixture(scope='module')
+def reference(chain):
+    return push_all(*chain, 'off')[0]
+
+
+def clouds(markers, rng, ghosts=3):
+    """Shuffled clouds with ghosts in the markers' box: (clouds, marker of each point)."""
+    low, high = np.nanmin(markers, axis=(0, 1)), np.nanmax(markers, axis=(0, 1))
+    out, truth = [], []
+    for m in markers:
+        seen = np.flatnonzero(np.isfinite(m).all(axis=1))
+        pts = np.concatenate([m[seen], rng.uniform(low, high, (ghosts, 3))])
+        who = np.concatenate([seen, np.full(ghosts, -1)])
+        order = rng.permutation(len(pts))
+        out.append(pts[order])
+        truth.append(who[order])
+    return out, truth
+
+
+def right_share(labels, truth):
+    """Share of the points (markers and ghosts) labelled right, and per frame all right."""
+    ok, n, frames = 0, 0, []
+    for k, who in enumerate(truth):
+        got = np.full(len(who), -1)
+        lab = labels[k]
+        got[lab[lab >= 0]] = np.flatnonzero(lab >= 0)
+        ok += int((got == who).sum())
+        n += len(who)
+        frames.append(bool((got == who).all()))
+    return ok / n, np.array(frames)
+
+
+def body_markers(model, body):
+    return [model.marker_names.index(n) for n in model.bodies[body] if n in model.marker_names]
+
+
+# -- full ----------------------------------------------------------------------------------
+def test_shuffled_clouds_with_ghosts_are_labelled_without_a_labelled_start(chain, reference):
+    """
+    No labelled first frame: the bodies are found by their shapes in the first frames
+    (a search of bounded time per frame), then every point is right, and the outputs are
+    those of the labelled run to 1 mm.
+    """
+    model, params, t, markers = chain
+    cl, truth = clouds(markers, np.random.default_rng(1))
+    points, labels, pipe = push_all(model, params, t, cl, 'full')
+    share, frames = right_share(labels, truth)
+    assert share >= 0.97 and frames[5:].all(), (share, np.flatnonzero(~frames))
+    right = [k for k in np.flatnonzero(frames) if k in points]
+    worst = max(np.abs(points[k] - reference[k]).max() for k in right)
+    assert worst < 1e-3, worst
+    counts = pipe.labeller.counts()
+    # every ghost, and the markers not yet found in the first frames
+    assert 3 * len(t) <= counts['ghosts'] <= 3 * len(t) + 5 * model.n_markers, counts
+    assert counts['reacquisitions'] >= model.n_markers    # the first frame: by shapes
+
+
+def test_a_ghost_where_an_occluded_marker_is_expected_is_not_taken(chain):
+    """A ghost 35 mm off an occluded marker (in its gate, out of its distances) stays a ghost."""
+    model, params, t, markers = chain
+    i = body_markers(model, 'body2')[-1]
+    others = [j for j in body_markers(model, 'body2') if j != i]
+    occluded = markers.copy()
+    occluded[20:40, i] = np.nan
+    rng = np.random.default_rng(2)
+    cl, truth = clouds(occluded, rng, ghosts=2)
+    for k in range(20, 40):
+        away = markers[k, i] - markers[k, others].mean(axis=0)
+        ghost = markers[k, i] + 0.035 * away / np.linalg.norm(away)
+        cl[k] = np.vstack([cl[k], ghost])
+        truth[k] = np.append(truth[k], -1)
+    _, labels, pipe = push_all(model, params, t, cl, 'full')
+    taken = sum(labels[k][i] >= 0 for k in range(20, 40))
+    assert taken <= 1, taken
+    share, frames = right_share(labels, truth)
+    assert frames[10:].all(), np.flatnonzero(~frames)
+
+
+def test_a_body_is_found_again_after_a_long_occlusion(chain):
+    """A whole body occluded for 25 frames (> reacquire_frames) is labelled again at once."""
+    model, params, t, markers = chain
+    body = body_markers(model, 'body3')
+    occluded = markers.copy()
+    occluded[15:40, body] = np.nan
+    cl, truth = clouds(occluded, np.random.default_rng(3))
+    _, labels, pipe = push_all(model, params, t, cl, 'full')
+    for k in range(42, len(t)):    # from the second frame it is seen again
+        rows = [int(np.flatnonzero(truth[k] == i)[0]) for i in body]
+        assert list(labels[k][body]) == rows, k
+    assert pipe.labeller.reacquisitions >= len(body) + 20
+
+
+def test_cloud_checks_and_a_refused_cloud_changes_nothing(chain):
+    model, params, t, markers = chain
+    cl, _ = clouds(markers[:12], np.random.default_rng(6))
+    pipe = Pipeline(model, params.replace({'input.labelling': 'full'}))
+    with pytest.raises(FrameError) as info:
+        pipe.push(t[0], np.ones((20 * model.n_markers, 3)))
+    assert info.value.reason == 'point_count'
+    with pytest.raises(FrameError) as info:
+        pipe.push(t[0], np.ones((5, 4)))
+    assert info.value.reason == 'shape'
+    for empty in (np.empty((0, 3)), np.full((4, 3), np.nan), np.zeros((3, 3))):
+        with pytest.raises(FrameError) as info:    # no point: all markers missing
+            pipe.push(t[0], empty)
+        assert info.value.reason == 'all_missing'
+    out = {}
+    for k in range(12):
+        out.update({e.tag: e.points for e in pipe.push(t[k], cl[k], tag=k)})
+        with pytest.raises(FrameError):
+            pipe.push(t[k], cl[k][::-1])     # stamp not after the previous one
+    want, _, _ = push_all(model, params, t[:12], cl, 'full')
+    assert out.keys() == want.keys()
+    for k in want:
+        assert np.array_equal(out[k], want[k], equal_nan=True), k
+
+
+# -- repair ----------------------------------------------------------------------------------
+def test_repair_swaps_back_exchanged_labels(chain):
+    """Labels of two markers of a body exchanged for 1-6 frames: right again at once."""
+    model, params, t, markers = chain
+    rng = np.random.default_rng(4)
+    swapped, events = markers.copy(), []
+    for k in range(5, len(t) - 8, 9):
+        i, j = rng.choice(body_markers(model, f'body{rng.integers(5)}'), 2, replace=False)
+        length = int(rng.integers(1, 7))
+        swapped[k:k + length, [i, j]] = markers[k:k + length, [j, i]]
+        events.append((k, length, i, j))
+    _, labels, pipe = push_all(model, params, t, swapped, 'repair')
+    undone = 0
+    for k, length, i, j in events:
+        # the input's row j holds marker i's point: right, marker i takes row j
+        right = [labels[f][i] == j and labels[f][j] == i for f in range(k, k + length)]
+        undone += all(right[1:]) and (right[0] or length == 1)
+    assert undone == len(events), (undone, len(events))
+    assert pipe.labeller.relabelled >= 2 * sum(e[1] for e in events)
+
+
+def test_repair_acts_in_run_and_step_as_in_push(chain):
+    """The compiled routes of `Pipeline.run` and `step` must not skip the labelling."""
+    model, params, t, markers = chain
+    params = params.replace({'outliers.threshold': 0.0})   # a configuration the kernel takes
+    swapped = markers.copy()
+    swapped[20:24, [0, 1]] = markers[20:24, [1, 0]]
+    pushed, _, by_push = push_all(model, params, t, swapped, 'repair')
+    params = params.replace({'input.labelling': 'repair'})
+    run = Pipeline(model, params)
+    traj = run.run(t, swapped)
+    step = Pipeline(model, params)
+    stepped = [step.step(t[k], swapped[k]).points for k in range(len(t))]
+    assert run.labeller.relabelled == step.labeller.relabelled == by_push.labeller.relabelled > 0
+    for k in range(len(t)):
+        np.testing.assert_array_equal(traj.points[k], pushed[k])
+        np.testing.assert_array_equal(stepped[k], pushed[k])
+
+
+def test_repair_leaves_a_clean_trial_bit_for_bit(chain):
+    model, params, t, markers = chain
+    off = Pipeline(model, params).run(t, markers)
+    on = Pipeline(model, params.replace({'input.labelling': 'repair'}))
+    rep = on.run(t, markers)
+    for name in ('q', 'qd', 'qdd', 'points', 'residual', 'iterations'):
+        assert np.array_equal(getattr(off, name), getattr(rep, name), equal_nan=True), name
+    assert on.labeller.relabelled == 0
+
+
+# -- measured gait -----------------------------------------------------------------------------
+@pytest.fixture(scope='module')
+def gait():
+    from kc_ros.io.mocap_files import read_mocap
+    model = load_model(config_path('gait2392_lower_calibrated.yaml'))
+    params = load_params(config_path('gait2392_node.yaml'))
+    trial = read_mocap(GAIT).select(model.marker_names)
+    markers = np.asarray(trial.markers, float)[:30]
+    return model, params, np.arange(len(markers)) / trial.rate_hz, markers
+
+
+@needs_gait
+def test_measured_gait_clouds_are_labelled_and_clean_repair_is_unchanged(gait):
+    model, params, t, markers = gait
+    reference = push_all(model, params, t, markers, 'off')[0]
+    repaired = push_all(model, params, t, markers, 'repair')[0]
+    assert all(np.array_equal(reference[k], repaired[k]) for k in reference)
+    cl, truth = clouds(markers, np.random.default_rng(5))
+    points, labels, _ = push_all(model, params, t, cl, 'full')
+    share, frames = right_share(labels, truth)
+    assert share >= 0.99, share
+    worst = max(np.abs(points[k] - reference[k]).max() for k in np.flatnonzero(frames))
+    assert worst < 1e-3, worst
+
+
+# -- parameters ----------------------------------------------------------------------------------
+def test_labelling_parameters():
+    assert validate({})['input.labelling'] == 'off'
+    assert validate({'input.labelling': False})['input.labelling'] == 'off'   # YAML's off
+    assert validate({'input.labelling': 'full'})['input.labelling'] == 'full'
+    with pytest.raises(ParamError, match='input.labelling: must be one of off, repair, full'):
+        validate({'input.labelling': 'on'})
+    with pytest.raises(ParamError, match='labelling.gate'):
+        validate({'labelling.gate': 0.5})
+    open_model = load_model(config_path('walking5_clusters.yaml'))
+    with pytest.raises(ParamError, match='labelling needs its distances'):
+        Pipeline(open_model, load_params(None, {'input.labelling': 'full',
+                                                'calibration.frames': 10}))
