@@ -26,6 +26,8 @@ import time
 
 import numpy as np
 
+from kc_ros.core import stream_batch
+from kc_ros.core.stream_batch import BatchStep  # noqa: F401  (of this interface)
 from kc_ros.core.errors import FrameError
 from kc_ros.core.estimates import Trajectory
 from kc_ros.core.stamps import StampGuard
@@ -61,24 +63,6 @@ message : str
 tag : object
     The frame's tag; for an internal error of `collect` or `flush`, the tag of the last
     estimate out (else of the last frame pushed; None before any).
-"""
-
-BatchStep = namedtuple('BatchStep', 'outputs tags ms drops diagnostics')
-BatchStep.__doc__ = """
-What one `Stream.push_batch` gave: the `Step` of each frame, joined, as arrays.
-
-Attributes
-----------
-outputs : Trajectory or None
-    The estimates out, one row each, in output order (None when none came out).
-tags : list
-    The tag of each row.
-ms : ndarray, shape (n_rows,)
-    `Output.ms` of each row.
-drops : list of Drop
-    In the order they happened.
-diagnostics : list of (int, dict)
-    /diagnostics key-values due right after the row given (`Output.diagnostics`).
 """
 
 Step = namedtuple('Step', 'outputs drops diagnostics')
@@ -190,7 +174,15 @@ class Stream:
         markers : ndarray, shape (n, n_markers, 3)
         tags : sequence of n tags
 
+        Runs of frames that the stream treats alike go through `Pipeline.push_batch`'s
+        loop (their ordinary frames compiled) with the bookkeeping done at once
+        (`kc_ros.core.stream_batch`); the outputs, drops and diagnostics are those of
+        `push_each` (the compute times of a run's estimates are its mean).
         """
+        return stream_batch.push_batch(self, t, markers, tags)
+
+    def push_each(self, t, markers, tags):
+        """`push_batch` as a loop of `push` (the reference)."""
         ests, ms, drops, diagnostics = [], [], [], []
         for k in range(len(t)):
             step = self.push(t[k], markers[k], tags[k])

@@ -1,0 +1,217 @@
+"""
+The KCP projection of `kc_ros.core._kernels.kcp` without its per-iteration costs (numba).
+
+The same equations in the same order of operations, so the same numbers: what differs is
+how the work is done. The constraints are evaluated with 3-vectors held in registers
+instead of small arrays, the Jacobian is read through its sparsity (each row touches a
+few coordinates: `jacobian_pattern`), and the Cholesky factor is computed and applied by
+its nonzeros (rows and columns of L found while factoring) rather than over its envelope.
+Terms skipped are exact zeros (a product with a structural zero), which leave every sum
+as it was while its terms are finite; a frame whose numbers are not finite anyway is
+reported by the caller (`kc_ros.core.frame_kernels`) as one for the Python way.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+def jacobian_pattern(n, dim, n_pts, pairs, angp):
+    """(rowptr, cols): the coordinates each constraint row can touch, ascending (CSR)."""
+    na = len(angp)
+    rows = []
+    for i, j in np.asarray(pairs).reshape(-1, 2):
+        rows.append([p * dim + c for p in (int(i), int(j)) if p < n_pts for c in range(dim)])
+    for k, pts in enumerate(np.asarray(angp).reshape(-1, 6)):
+        rows.append([int(p) * dim + c for p in pts if p < n_pts for c in range(dim)]
+                    + [n - na + k])
+    rowptr = np.zeros(len(rows) + 1, np.int64)
+    cols = []
+    for r, row in enumerate(rows):
+        row = sorted(set(row))
+        cols += row
+        rowptr[r + 1] = len(cols)
+    return rowptr, np.array(cols, np.int64)
+
+
+@njit(cache=True, inline='always')
+def _p(q, const, i, dim, n_pts):
+    if i < n_pts:
+        return q[i * dim], q[i * dim + 1], (q[i * dim + 2] if dim == 3 else 0.0)
+    k = i - n_pts
+    return const[k, 0], const[k, 1], const[k, 2]
+
+
+@njit(cache=True, inline='always')
+def _v(qd, i, dim, n_pts):
+    if i < n_pts:
+        return qd[i * dim], qd[i * dim + 1], (qd[i * dim + 2] if dim == 3 else 0.0)
+    return 0.0, 0.0, 0.0
+
+
+@njit(cache=True, inline='always')
+def _sub(x, y):
+    return x[0] - y[0], x[1] - y[1], x[2] - y[2]
+
+
+@njit(cache=True, inline='always')
+def _cross(x, y):
+    return (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+
+
+@njit(cache=True, inline='always')
+def _dot(x, y):
+    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+
+@njit(cache=True, inline='always')
+def _grad(J, row, i, g0, g1, g2, sign, dim, n_pts):
+    if i < n_pts:
+        J[row, i * dim] += sign * g0
+        J[row, i * dim + 1] += sign * g1
+        if dim == 3:
+            J[row, i * dim + 2] += sign * g2
+
+
+@njit(cache=True, inline='always')
+def _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, c):
+    """Component c of the angle equation's gradient in a (see `_kernels.evaluate`)."""
+    gs = (rxu[c] - S / nn * a[c]) / nn
+    gc = (-(ua * r[c] + ra * u[c]) + 2.0 * ra * ua / n2 * a[c]) / n2
+    return gs * cs - gc * sn
+
+
+@njit(cache=True)
+def evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, want_jac):
+    """`_kernels.evaluate` (J zeroed on its pattern only: nothing else is ever written)."""
+    nd = pairs.shape[0]
+    na = angp.shape[0]
+    n = q.size
+    if want_jac:
+        for r in range(nd + na):
+            for e in range(rowptr[r], rowptr[r + 1]):
+                J[r, cols[e]] = 0.0
+    for k in range(nd):
+        d = _sub(_p(q, const, pairs[k, 0], dim, n_pts), _p(q, const, pairs[k, 1], dim, n_pts))
+        phi[k] = _dot(d, d) - L2[k]
+        if want_jac:
+            g0, g1, g2 = d[0] * 2.0, d[1] * 2.0, d[2] * 2.0
+            _grad(J, k, pairs[k, 0], g0, g1, g2, 1.0, dim, n_pts)
+            _grad(J, k, pairs[k, 1], g0, g1, g2, -1.0, dim, n_pts)
+    for j in range(na):
+        row = nd + j
+        u = _sub(_p(q, const, angp[j, 1], dim, n_pts), _p(q, const, angp[j, 0], dim, n_pts))
+        r = _sub(_p(q, const, angp[j, 3], dim, n_pts), _p(q, const, angp[j, 2], dim, n_pts))
+        a = _sub(_p(q, const, angp[j, 5], dim, n_pts), _p(q, const, angp[j, 4], dim, n_pts))
+        theta = q[n - na + j]
+        cs = math.cos(theta)
+        sn = math.sin(theta)
+        n2 = _dot(a, a)
+        nn = math.sqrt(n2)
+        rxu = _cross(r, u)
+        S = _dot(a, rxu) / nn
+        ra = _dot(r, a)
+        ua = _dot(u, a)
+        C = _dot(r, u) - ra * ua / n2
+        phi[row] = S * cs - C * sn
+        if not want_jac:
+            continue
+        t = _cross(a, r)
+        g0 = t[0] / nn * cs - (r[0] - ra / n2 * a[0]) * sn
+        g1 = t[1] / nn * cs - (r[1] - ra / n2 * a[1]) * sn
+        g2 = t[2] / nn * cs - (r[2] - ra / n2 * a[2]) * sn
+        _grad(J, row, angp[j, 1], g0, g1, g2, 1.0, dim, n_pts)
+        _grad(J, row, angp[j, 0], g0, g1, g2, -1.0, dim, n_pts)
+        t = _cross(u, a)
+        g0 = t[0] / nn * cs - (u[0] - ua / n2 * a[0]) * sn
+        g1 = t[1] / nn * cs - (u[1] - ua / n2 * a[1]) * sn
+        g2 = t[2] / nn * cs - (u[2] - ua / n2 * a[2]) * sn
+        _grad(J, row, angp[j, 3], g0, g1, g2, 1.0, dim, n_pts)
+        _grad(J, row, angp[j, 2], g0, g1, g2, -1.0, dim, n_pts)
+        g0 = _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 0)
+        g1 = _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 1)
+        g2 = _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 2)
+        _grad(J, row, angp[j, 5], g0, g1, g2, 1.0, dim, n_pts)
+        _grad(J, row, angp[j, 4], g0, g1, g2, -1.0, dim, n_pts)
+        J[row, n - na + j] += -S * sn - C * cs
+
+
+@njit(cache=True)
+def angle_values(q, dim, n_pts, angp, const, out):
+    """`_kernels.angle_values`."""
+    for j in range(angp.shape[0]):
+        u = _sub(_p(q, const, angp[j, 1], dim, n_pts), _p(q, const, angp[j, 0], dim, n_pts))
+        r = _sub(_p(q, const, angp[j, 3], dim, n_pts), _p(q, const, angp[j, 2], dim, n_pts))
+        a = _sub(_p(q, const, angp[j, 5], dim, n_pts), _p(q, const, angp[j, 4], dim, n_pts))
+        n2 = _dot(a, a)
+        S = _dot(a, _cross(r, u)) / math.sqrt(n2)
+        C = _dot(r, u) - _dot(r, a) * _dot(u, a) / n2
+        out[j] = math.atan2(S, C)
+
+
+@njit(cache=True)
+def convective(q, qd, dim, n_pts, pairs, angp, const, out):
+    """`_kernels.convective`."""
+    nd = pairs.shape[0]
+    na = angp.shape[0]
+    n = q.size
+    for k in range(nd):
+        dv = _sub(_v(qd, pairs[k, 0], dim, n_pts), _v(qd, pairs[k, 1], dim, n_pts))
+        s = 0.0
+        for c in range(3):
+            s += dv[c] ** 2
+        out[k] = 2.0 * s
+    for j in range(na):
+        u = _sub(_p(q, const, angp[j, 1], dim, n_pts), _p(q, const, angp[j, 0], dim, n_pts))
+        u1 = _sub(_v(qd, angp[j, 1], dim, n_pts), _v(qd, angp[j, 0], dim, n_pts))
+        r = _sub(_p(q, const, angp[j, 3], dim, n_pts), _p(q, const, angp[j, 2], dim, n_pts))
+        r1 = _sub(_v(qd, angp[j, 3], dim, n_pts), _v(qd, angp[j, 2], dim, n_pts))
+        a = _sub(_p(q, const, angp[j, 5], dim, n_pts), _p(q, const, angp[j, 4], dim, n_pts))
+        a1 = _sub(_v(qd, angp[j, 5], dim, n_pts), _v(qd, angp[j, 4], dim, n_pts))
+        theta = q[n - na + j]
+        w = qd[n - na + j]
+        t1 = _cross(r, u)
+        P0 = _dot(a, t1)
+        P1 = _dot(a1, t1)
+        t1 = _cross(r1, u)
+        P1 += _dot(a, t1)
+        P2 = _dot(a1, t1)
+        t1 = _cross(r, u1)
+        P1 += _dot(a, t1)
+        P2 += _dot(a1, t1)
+        t1 = _cross(r1, u1)
+        P2 = 2.0 * (P2 + _dot(a, t1))
+        m0 = _dot(a, a)
+        m1 = 2.0 * _dot(a, a1)
+        m2 = 2.0 * _dot(a1, a1)
+        n0 = math.sqrt(m0)
+        n1 = 0.5 * m1 / n0
+        n2 = (0.5 * m2 - n1 * n1) / n0
+        S0 = P0 / n0
+        S1 = (P1 - S0 * n1) / n0
+        S2 = (P2 - 2.0 * S1 * n1 - S0 * n2) / n0
+        D1 = _dot(r1, u) + _dot(r, u1)
+        D2 = 2.0 * _dot(r1, u1)
+        g0 = _dot(r, a)
+        k0 = _dot(u, a)
+        g1 = _dot(r1, a) + _dot(r, a1)
+        k1 = _dot(u1, a) + _dot(u, a1)
+        g2 = 2.0 * _dot(r1, a1)
+        k2 = 2.0 * _dot(u1, a1)
+        E0 = g0 * k0
+        E1 = g1 * k0 + g0 * k1
+        E2 = g2 * k0 + 2.0 * g1 * k1 + g0 * k2
+        F0 = E0 / m0
+        F1 = (E1 - F0 * m1) / m0
+        F2 = (E2 - 2.0 * F1 * m1 - F0 * m2) / m0
+        C0 = _dot(r, u) - F0
+        C1 = D1 - F1
+        C2 = D2 - F2
+        cs = math.cos(theta)
+        sn = math.sin(theta)
+        c1 = -sn * w
+        s1 = cs * w
+        c2 = -cs * w * w
+        s2 = -sn * w * w
+        out[nd + j] = (S2 * cs + 2.0 * S1 * c1 + S0 * c2) - (C2 * sn + 2.0 * C1 * s1 + C0 * s2)

@@ -1,0 +1,367 @@
+"""
+`kcp_fast`: one KCP frame as `kc_ros.core._kernels.kcp` computes it, by the nonzeros.
+
+See `kc_ros.core.kcp_kernel` for what differs (the work, not the numbers). The matrices
+live in a workspace made once per run of frames (`workspace`).
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from kc_ros.core.kcp_kernel import angle_values, convective, evaluate
+
+
+def workspace(n, rowptr, cols):
+    """
+    The work arrays of `kcp_fast` for n coordinates and the Jacobian pattern (rowptr, cols).
+
+    (M, L, J, Jfull, row nonzeros of L, their counts, column nonzeros, their counts, marks,
+    an index buffer, the lower pattern of M as (mptr, mcols), an accumulator).
+    """
+    m = len(rowptr) - 1
+    lower = [set() for _ in range(n)]
+    for r in range(m):
+        row = cols[rowptr[r]:rowptr[r + 1]]
+        for a in row:
+            lower[a].update(int(b) for b in row if b <= a)
+    for i in range(n):
+        lower[i].add(i)
+    mptr = np.zeros(n + 1, np.int64)
+    mptr[1:] = np.cumsum([len(x) for x in lower])
+    mcols = np.array([b for x in lower for b in sorted(x)], np.int64)
+    return (np.zeros((n, n)), np.zeros((n, n)), np.zeros((m, n)), np.zeros((m, n)),
+            np.zeros((n, n), np.int64), np.zeros(n, np.int64), np.zeros((n, n), np.int64),
+            np.zeros(n, np.int64), np.zeros(n, np.bool_), np.zeros(n, np.int64), mptr, mcols,
+            np.zeros(n))
+
+
+@njit(cache=True)
+def _normal(J, rowptr, cols, w_eff, alpha, M, ws):
+    """
+    `_kernels._normal_matrix`, its lower triangle (all `_chol` reads): the nonzeros of
+    each row found on its pattern, M cleared on its pattern only.
+    """
+    idx, mptr, mcols = ws[9], ws[10], ws[11]
+    n = M.shape[0]
+    for i in range(n):
+        for e in range(mptr[i], mptr[i + 1]):
+            M[i, mcols[e]] = 0.0
+    for r in range(rowptr.size - 1):
+        nnz = 0
+        for e in range(rowptr[r], rowptr[r + 1]):
+            j = cols[e]
+            if J[r, j] != 0.0:
+                idx[nnz] = j
+                nnz += 1
+        for a in range(nnz):
+            ja = idx[a]
+            ga = alpha * J[r, ja]
+            for b in range(a + 1):
+                jb = idx[b]
+                M[ja, jb] += ga * J[r, jb]
+    for i in range(n):
+        M[i, i] += w_eff[i]
+
+
+@njit(cache=True)
+def _chol(M, ws):
+    """
+    `_kernels._cholesky` by the nonzeros of L; False where M is not positive definite.
+
+    Row i of L solves L[:i, :i] y = M[i, :i] column by column: each y_j found updates the
+    rows below it that column j of L reaches, in ascending j, which subtracts the same
+    products in the same order as the row-by-row dot products of `_kernels._cholesky`.
+    """
+    L, rnz, rcnt, cnz, ccnt, mark = ws[1], ws[4], ws[5], ws[6], ws[7], ws[8]
+    mptr, mcols, x = ws[10], ws[11], ws[12]
+    n = M.shape[0]
+    for i in range(n):          # clear what the last factor wrote
+        for e in range(rcnt[i]):
+            L[i, rnz[i, e]] = 0.0
+        rcnt[i] = 0
+        ccnt[i] = 0
+    for i in range(n):
+        fi = mcols[mptr[i]]
+        for e in range(mptr[i], mptr[i + 1] - 1):
+            j = mcols[e]
+            if M[i, j] != 0.0:
+                x[j] = M[i, j]
+                mark[j] = True
+        cnt = 0
+        for j in range(fi, i):
+            if not mark[j]:
+                continue
+            mark[j] = False
+            v = x[j] / L[j, j]
+            x[j] = 0.0
+            if v != 0.0:
+                L[i, j] = v
+                rnz[i, cnt] = j
+                cnt += 1
+                for e in range(ccnt[j]):
+                    r = cnz[j, e]
+                    x[r] -= L[r, j] * v
+                    mark[r] = True
+                cnz[j, ccnt[j]] = i
+                ccnt[j] += 1
+        s = M[i, i]
+        for e in range(cnt):
+            k = rnz[i, e]
+            s -= L[i, k] * L[i, k]
+        rcnt[i] = cnt
+        if s <= 0.0:
+            return False
+        L[i, i] = math.sqrt(s)
+    return True
+
+
+@njit(cache=True)
+def _solve(ws, b, x):
+    """`_kernels._chol_solve` by the nonzeros of L."""
+    L, rnz, rcnt, cnz, ccnt = ws[1], ws[4], ws[5], ws[6], ws[7]
+    n = b.size
+    for i in range(n):
+        s = b[i]
+        for e in range(rcnt[i]):
+            k = rnz[i, e]
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for e in range(ccnt[i]):
+            k = cnz[i, e]
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@njit(cache=True)
+def _jx(J, rowptr, cols, x, out):
+    for r in range(rowptr.size - 1):
+        s = 0.0
+        for e in range(rowptr[r], rowptr[r + 1]):
+            s += J[r, cols[e]] * x[cols[e]]
+        out[r] = s
+
+
+@njit(cache=True)
+def _jtx(J, rowptr, cols, y, out):
+    out[:] = 0.0
+    for r in range(rowptr.size - 1):
+        yr = y[r]
+        if yr != 0.0:
+            for e in range(rowptr[r], rowptr[r + 1]):
+                out[cols[e]] += J[r, cols[e]] * yr
+
+
+@njit(cache=True)
+def _refined(ws, J, rowptr, cols, w, x_star, c, alpha, refinements, x):
+    """`_kernels._refined`."""
+    m = J.shape[0]
+    n = x.size
+    sigma = np.zeros(m)
+    t = np.empty(m)
+    u = np.empty(m)
+    g = np.empty(n)
+    dx = np.empty(n)
+    x[:] = x_star
+    for _ in range(refinements + 1):
+        _jx(J, rowptr, cols, x, t)
+        for r in range(m):
+            u[r] = sigma[r] + alpha * (t[r] + c[r])
+        _jtx(J, rowptr, cols, u, g)
+        for i in range(n):
+            g[i] = w[i] * (x[i] - x_star[i]) + g[i]
+        _solve(ws, g, dx)
+        for i in range(n):
+            x[i] -= dx[i]
+        _jx(J, rowptr, cols, x, t)
+        for r in range(m):
+            sigma[r] += alpha * (t[r] + c[r])
+
+
+@njit(cache=True)
+def _mask(phi, J, rowptr, cols, nd, dep, jac):
+    for j in range(dep.size):
+        if dep[j]:
+            phi[nd + j] = 0.0
+            if jac:
+                for e in range(rowptr[nd + j], rowptr[nd + j + 1]):
+                    J[nd + j, cols[e]] = 0.0
+
+
+@njit(cache=True)
+def _hessian(M, mu, pairs, dim, n_pts):
+    """`_kernels._add_distance_hessian`."""
+    for k in range(pairs.shape[0]):
+        i, j = pairs[k, 0], pairs[k, 1]
+        v = 2.0 * mu[k]
+        for c in range(dim):
+            if i < n_pts:
+                M[i * dim + c, i * dim + c] += v
+            if j < n_pts:
+                M[j * dim + c, j * dim + c] += v
+            if i < n_pts and j < n_pts:
+                M[i * dim + c, j * dim + c] -= v
+                M[j * dim + c, i * dim + c] -= v
+
+
+@njit(cache=True)
+def _merit(q, q_star, w_meas, phi, lam, alpha):
+    f = 0.0
+    for i in range(q.size):
+        if w_meas[i] > 0.0:
+            f += 0.5 * w_meas[i] * (q[i] - q_star[i]) ** 2
+    for k in range(phi.size):
+        f += phi[k] * (lam[k] + 0.5 * alpha * phi[k])
+    return f
+
+
+@njit(cache=True)
+def _set_dependent(q, dim, n_pts, angp, const, dep, buf):
+    na = dep.size
+    n = q.size
+    angle_values(q, dim, n_pts, angp, const, buf)
+    for j in range(na):
+        if dep[j]:
+            th = q[n - na + j]
+            d = buf[j] - th
+            d = (d + math.pi) % (2.0 * math.pi) - math.pi
+            q[n - na + j] = th + d
+
+
+@njit(cache=True)
+def _rates(J, rowptr, cols, x, c, nd, dep, n):
+    """`_kernels._dependent_rates`."""
+    na = dep.size
+    for j in range(na):
+        if dep[j]:
+            row = nd + j
+            col = n - na + j
+            s = c[row]
+            for e in range(rowptr[row], rowptr[row + 1]):
+                i = cols[e]
+                if i != col:
+                    s += J[row, i] * x[i]
+            x[col] = -s / J[row, col]
+
+
+@njit(cache=True)
+def _max_abs(x):
+    """np.max(np.abs(x)) (NaN if any), 0 for none."""
+    out = 0.0
+    for v in x:
+        a = abs(v)
+        if a != a:
+            return a
+        if a > out:
+            out = a
+    return out
+
+
+@njit(cache=True)
+def kcp_fast(q_star, qd_star, qdd_star, w, q_start, alpha, dq_tol, phi_tol, max_iterations,
+             refinements, eps_weight, dim, n_pts, pairs, L2, angp, const, rowptr, cols, ws,
+             q, qd, qdd):
+    """
+    `_kernels.kcp` from zero multipliers into q, qd, qdd.
+
+    Returns (ok, residual, velocity residual, acceleration residual, iterations,
+    converged); not ok where `_kernels.kcp` raises (a matrix not positive definite).
+    """
+    n = q_star.size
+    nd = pairs.shape[0]
+    na = angp.shape[0]
+    m = nd + na
+    M, J, Jfull = ws[0], ws[2], ws[3]
+    w_eff, w_meas, target = np.empty(n), np.empty(n), np.empty(n)
+    xv, xa = np.empty(n), np.empty(n)
+    for i in range(n):
+        if w[i] <= 0.0:
+            w_eff[i], w_meas[i], target[i], xv[i], xa[i] = eps_weight, 0.0, 0.0, 0.0, 0.0
+        else:
+            w_eff[i], w_meas[i], target[i] = w[i], w[i], w[i] * q_star[i]
+            xv[i], xa[i] = qd_star[i], qdd_star[i]
+    dep = np.zeros(na, np.bool_)
+    for j in range(na):
+        dep[j] = w[n - na + j] <= 0.0
+    q[:] = q_start
+    lam = np.zeros(m)
+    phi, phi_try, t, ang = np.zeros(m), np.zeros(m), np.empty(m), np.empty(na)
+    rhs, dq, q_try = np.empty(n), np.empty(n), np.empty(n)
+    _set_dependent(q, dim, n_pts, angp, const, dep, ang)
+    evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, True)
+    _mask(phi, J, rowptr, cols, nd, dep, True)
+    converged = False
+    iterations = 0
+    for it in range(max_iterations):
+        iterations = it + 1
+        _normal(J, rowptr, cols, w_eff, alpha, M, ws)
+        for r in range(m):
+            t[r] = alpha * phi[r] + lam[r]
+        _jtx(J, rowptr, cols, t, rhs)
+        for i in range(n):
+            rhs[i] = target[i] - w_meas[i] * q[i] - rhs[i]
+        newton = False
+        if it > 0:
+            _hessian(M, lam, pairs, dim, n_pts)
+            if _chol(M, ws):
+                newton = True
+            else:
+                _normal(J, rowptr, cols, w_eff, alpha, M, ws)
+        if not newton and not _chol(M, ws):
+            return False, 0.0, 0.0, 0.0, iterations, False
+        _solve(ws, rhs, dq)
+        f0 = _merit(q, q_star, w_meas, phi, lam, alpha)
+        step = 1.0
+        tries = 8 if _max_abs(dq) > 1e4 * dq_tol else 0
+        for _ in range(tries):
+            for i in range(n):
+                q_try[i] = q[i] + step * dq[i]
+            evaluate(q_try, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi_try, J,
+                     False)
+            _mask(phi_try, J, rowptr, cols, nd, dep, False)
+            if _merit(q_try, q_star, w_meas, phi_try, lam, alpha) <= f0:
+                break
+            step *= 0.5
+        for i in range(n):
+            dq[i] *= step
+        if newton:
+            _jx(J, rowptr, cols, dq, t)
+            for r in range(m):
+                lam[r] += alpha * (phi[r] + t[r])
+        for i in range(n):
+            q[i] = q[i] + dq[i]
+        _set_dependent(q, dim, n_pts, angp, const, dep, ang)
+        evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, True)
+        _mask(phi, J, rowptr, cols, nd, dep, True)
+        if not newton:
+            for r in range(m):
+                lam[r] += alpha * phi[r]
+        if _max_abs(dq) <= dq_tol and _max_abs(phi) <= phi_tol:
+            converged = True
+            break
+    _normal(J, rowptr, cols, w_eff, alpha, M, ws)
+    if not _chol(M, ws):
+        return False, 0.0, 0.0, 0.0, iterations, False
+    phi_full = np.zeros(m)
+    evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi_full, Jfull, True)
+    zeros = np.zeros(m)
+    _refined(ws, J, rowptr, cols, w_meas, xv, zeros, alpha, refinements, qd)     # eq. (11)
+    _rates(Jfull, rowptr, cols, qd, zeros, nd, dep, n)
+    conv = np.empty(m)
+    convective(q, qd, dim, n_pts, pairs, angp, const, conv)
+    conv_masked = conv.copy()
+    for j in range(na):
+        if dep[j]:
+            conv_masked[nd + j] = 0.0
+    _refined(ws, J, rowptr, cols, w_meas, xa, conv_masked, alpha, refinements, qdd)  # (12)
+    _rates(Jfull, rowptr, cols, qdd, conv, nd, dep, n)
+    # The residuals as `_kernels.kcp` computes them (the same dense products, to the bit).
+    res = math.sqrt(np.sum(phi_full * phi_full))
+    v = Jfull @ qd
+    vres = math.sqrt(np.sum(v * v))
+    acc = Jfull @ qdd + conv
+    ares = math.sqrt(np.sum(acc * acc))
+    return True, res, vres, ares, iterations, converged

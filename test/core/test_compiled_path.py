@@ -1,0 +1,235 @@
+"""
+The compiled frame path gives the numbers of the Python one (`kc_ros.core.frame_path`).
+
+`Pipeline.push_batch`, `Pipeline.run` and `Pipeline.step` take runs of ordinary frames
+the compiled way and hand the others to `Pipeline.push`; `Stream.push_batch` does the
+stream's bookkeeping of such runs at once. Each is compared here, to 1e-12, with the
+frame-by-frame Python loop, on streams with drops, restarts and occlusions, and the
+compiled way is checked to be taken (else the comparison would be of a path with itself).
+"""
+
+from pathlib import Path
+import re
+
+import numpy as np
+import pytest
+
+from kc_ros import config_path, load_model, load_params, Pipeline
+from kc_ros.core.estimates import Trajectory
+from kc_ros.core.frame_path import FramePath
+from kc_ros.core.stream import Stream
+from kc_ros.studies.synthetic import chain_model, chain_trial
+
+ROOT = Path(__file__).resolve().parents[2]
+WALK = ROOT.parent / 'shared' / 'data' / 'opensim_walking5.c3d'
+
+
+def reference(model, params, t, m, tags):
+    """The frames pushed one by one: (Trajectory or None, tags, [(tag, message)])."""
+    pipe = Pipeline(model, params)
+    ests, drops = [], []
+    for k in range(len(t)):
+        try:
+            ests += pipe.push(t[k], m[k], tag=tags[k])
+        except Exception as exc:   # FrameError: the test compares the messages
+            drops.append((tags[k], str(exc)))
+    out = Trajectory.from_estimates(ests) if ests else None
+    return out, [e.tag for e in ests], drops
+
+
+def assert_same(a, b, tol=1e-12):
+    """All fields of two trajectories: integers equal, floats to tol (NaN alike)."""
+    assert (a is None) == (b is None)
+    if a is None:
+        return
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if name == 'dropped':
+            assert list(x) == list(y)
+            continue
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape, name
+        assert x.dtype == y.dtype, name
+        if x.dtype.kind != 'f':
+            np.testing.assert_array_equal(x, y, err_msg=name)
+            continue
+        np.testing.assert_array_equal(np.isnan(x), np.isnan(y), err_msg=name)
+        fin = np.isfinite(x)
+        scale = max(1.0, float(np.abs(x[fin]).max(initial=0.0)))
+        np.testing.assert_allclose(x[fin], y[fin], rtol=0, atol=tol * scale, err_msg=name)
+
+
+def check_batch(model, params, t, m, min_compiled):
+    """push_batch (in two calls: the stream goes on) == push frame by frame."""
+    tags = [f'f{k}' for k in range(len(t))]
+    want, want_tags, want_drops = reference(model, params, t, m, tags)
+    pipe = Pipeline(model, params)
+    half = len(t) // 2
+    first = pipe.push_batch(t[:half], m[:half], tags[:half])
+    second = pipe.push_batch(t[half:], m[half:], tags[half:])
+    got = Trajectory(**{f: np.concatenate([getattr(first.outputs, f), getattr(
+        second.outputs, f)]) for f in Trajectory.__dataclass_fields__ if f != 'dropped'},
+        dropped=[])
+    assert_same(want, got)
+    assert first.tags + second.tags == want_tags
+    assert [(tag, str(exc)) for tag, exc in first.dropped + second.dropped] == want_drops
+    path = FramePath.of(pipe)
+    assert path.compiled_frames >= min_compiled * len(t), path.declined
+    return pipe
+
+
+@pytest.fixture(scope='module')
+def fourbar():
+    from kc_ros.studies.benchmark import make_fourbar_trial
+    truth, markers = make_fourbar_trial('gaussian', seed=0)
+    return load_model(config_path('fourbar.yaml')), truth.t, markers
+
+
+def faulty(t, m):
+    """A copy with refused, implausible, occluded frames, a long gap and bad stamps."""
+    t, m = t.copy(), m.copy()
+    t[20] = t[19]                 # not after the previous: refused (stamp_order)
+    t[30] = np.nan                # refused (time)
+    m[40] = np.nan                # all markers missing: refused
+    m[50, 0] = 1e300              # implausible: made missing
+    m[60:70, 1] = np.nan          # an occluded marker
+    m[80, 1] += 3.0               # a spike
+    t[120:] += 0.5                # a gap longer than smoother.max_gap: a restart
+    return t, m
+
+
+def test_fourbar_batch_is_push_frame_by_frame(fourbar):
+    model, t, m = fourbar
+    check_batch(model, load_params(None, {}), t, m, 0.95)
+
+
+def test_fourbar_batch_with_faults_is_push_frame_by_frame(fourbar):
+    model, t, m = fourbar
+    t, m = faulty(t, m)
+    pipe = check_batch(model, load_params(None, {}), t, m, 0.7)
+    declined = FramePath.of(pipe).declined
+    assert declined['time'] and declined['restart'] and declined['all_missing']
+
+
+def test_fourbar_run_and_step_are_the_python_loop(fourbar):
+    """run (compiled) == run with unit weights (the Python loop); step == push."""
+    model, t, m = fourbar
+    t, m = faulty(t, m)
+    params = load_params(None, {'smoother.cutoff_hz': 8.0})   # gamma, beta per step
+    pipe = Pipeline(model, params)
+    compiled = pipe.run(t, m)
+    assert_same(compiled, pipe.run(t, m, weights=np.ones(m.shape[:2])))
+    assert FramePath.of(pipe).compiled_frames > len(t) // 2
+    a, b = Pipeline(model, params), Pipeline(model, params)
+    for k in range(len(t)):
+        try:
+            got = a.step(t[k], m[k])
+        except Exception as exc:
+            with pytest.raises(type(exc), match='.'):
+                b.push(t[k], m[k])
+            continue
+        want = b.push(t[k], m[k])[0]
+        assert_same(*(Trajectory.from_estimates([e]) for e in (want, got)))
+    assert FramePath.of(a).compiled_frames > len(t) // 2
+
+
+def test_chain40_batch_is_push_frame_by_frame():
+    t, m = chain_trial(duration=0.4, rate=100.0, noise=0.002)
+    m = m.copy()
+    m[10:20, 3] = np.nan         # markers occluded, reconstructed by their bodies
+    m[25, :5] = np.nan
+    check_batch(chain_model(), load_params(None, {}), t, m, 0.8)
+
+
+@pytest.mark.skipif(not WALK.is_file(), reason=f'the measured trial {WALK} is absent')
+def test_a_measured_walk_with_occlusions_is_push_frame_by_frame():
+    from kc_ros.io.mocap_files import read_mocap
+    model = load_model(config_path('walking5_clusters_calibrated.yaml'))
+    params = load_params(config_path('walking5_node.yaml'), {'outliers.threshold': 0.0})
+    trial = read_mocap(WALK).select(model.marker_names)
+    seen = np.isfinite(trial.markers).all(axis=(1, 2))
+    start = int(np.flatnonzero(seen)[0]) - 20     # the subject entering: occlusions
+    window = slice(max(start, 0), max(start, 0) + 200)
+    t, m = trial.t[window], trial.markers[window]
+    assert not np.isfinite(m).all()
+    check_batch(model, params, t, m, 0.3)
+
+
+def stream_case(fourbar, batch):
+    """The four-bar with faults and a run of jumping stamps through a Stream with a clock."""
+    model, t, m = fourbar
+    t, m = faulty(t, m)
+    t[150:154] += 100.0           # jumps, refused, then a restart at the stamps after
+    t[154:] += 100.0
+    tags = [k if not np.isfinite(tk) else int(round(tk * 1e9)) for k, tk in enumerate(t)]
+    params = load_params(None, {'diagnostics_period': 0.1, 'input.stamp_jump_frames': 3})
+    stream = Stream(Pipeline(model, params), clock=int)
+    step = (stream.push_batch if batch else stream.push_each)(t[:90], m[:90], tags[:90])
+    more = (stream.push_batch if batch else stream.push_each)(t[90:], m[90:], tags[90:])
+    return stream, step, more
+
+
+TIMING = ('ms', 'rate', 'seconds', 'latency', 'cpu')
+
+
+def wall(value):
+    """A value with the wall-clock durations of its message taken out."""
+    return re.sub(r'[0-9.e+-]+ s\b', '_ s', value) if isinstance(value, str) else value
+
+
+def test_stream_batch_is_the_per_frame_loop(fourbar):
+    want_stream, *want = stream_case(fourbar, batch=False)
+    got_stream, *got = stream_case(fourbar, batch=True)
+    for a, b in zip(want, got):
+        assert_same(a.outputs, b.outputs)
+        assert a.tags == b.tags
+        assert a.drops == b.drops
+        assert [k for k, _ in a.diagnostics] == [k for k, _ in b.diagnostics]
+        for (_, x), (_, y) in zip(a.diagnostics, b.diagnostics):
+            keep = [key for key in x if not any(w in key for w in TIMING)]
+            assert {key: wall(x[key]) for key in keep} == {key: wall(y.get(key))
+                                                           for key in keep}
+    assert len(want[0].diagnostics) >= 5 and want[1].drops
+    for name in ('received', 'published', 'not_converged', 'n_ok', 'iterations_sum',
+                 'restarts', 'stamp_restarts', 'dropped', 'res_max', 'downweighted'):
+        assert getattr(got_stream.stats, name) == getattr(want_stream.stats, name), name
+    assert got_stream.worst == want_stream.worst
+    assert got_stream.first_drops == want_stream.first_drops
+    assert got_stream.last_tag == want_stream.last_tag
+    assert want_stream.stats.stamp_restarts == 1
+    assert FramePath.of(got_stream.pipeline).compiled_frames > 100
+
+
+def test_the_sparse_kcp_kernel_is_the_dense_one(fourbar):
+    """kcp_fast gives _kernels.kcp's numbers on the frames of streams with occlusions."""
+    from kc_ros.core.kcp_kernel import jacobian_pattern
+    from kc_ros.core.kcp_solve import kcp_fast, workspace
+    model, t, m = fourbar
+    ct, cm = chain_trial(duration=0.1, rate=100.0, noise=0.002)
+    cm = cm.copy()
+    cm[3:6, 2] = np.nan
+    for model, t, m in ((model, *faulty(t, m)), (chain_model(), ct, cm)):
+        pipe = Pipeline(model, load_params(None, {}))
+        calls, kernel = [], pipe.projector._kernel
+        pipe.projector._kernel = lambda *a: (calls.append(a), kernel(*a))[1]
+        for k in range(len(t)):
+            try:
+                pipe.push(t[k], m[k])
+            except Exception:   # the refused frames of `faulty`
+                pass
+        assert len(calls) >= 8
+        _, _, pairs, L2, angp, const = pipe.projector.kernel_args
+        n = model.n_coords
+        pattern = jacobian_pattern(n, model.dimension, model.n_points, pairs, angp)
+        ws = workspace(n, *pattern)
+        zero_weight = 0
+        for a in calls:
+            want = kernel(*a)
+            q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
+            ok, *got = kcp_fast(*a[:5], *a[6:], *pattern, ws, q, qd, qdd)
+            assert ok
+            for x, y in zip((q, qd, qdd), want[:3]):
+                np.testing.assert_array_equal(x, y)
+            assert got == [want[5], want[6], want[7], want[8], want[9]]
+            zero_weight += bool((a[3][:model.n_markers * model.dimension] <= 0).any())
+        assert zero_weight >= 2    # frames with occluded markers among them
