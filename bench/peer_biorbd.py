@@ -8,6 +8,9 @@ through ``biorbd.KalmanReconsMarkers`` at a sweep of noise factors, of which the
 shown. Scores are eta (percent, kc_ros.core.metrics) per joint coordinate, averaged over the
 five, after the first 0.5 s; lags are effective lags; times are wall clock per frame.
 
+Under each table: the time per frame of each extra method (ekf by default) beside
+biorbd's, on the same frames, and their ratio.
+
     python bench/peer_biorbd.py [--seeds 0 1] [--sigma 0.005] [--methods ekf] [--sweep]
 """
 
@@ -37,6 +40,23 @@ def table(rows):
     return format_eta_table([(r.label, r[1:]) for r in rows], PEER_COLUMNS)
 
 
+def timing(rows, runs):
+    """
+    Time per frame of each extra method beside biorbd's filter, and the ratio.
+
+    ``rows`` as `compare_with_biorbd` returns them: the runs in order, then biorbd's best.
+    """
+    peer = rows[len(runs)]
+    lines = []
+    for (label, overrides), row in zip(runs, rows):
+        if label != overrides.get('method'):
+            continue     # the kcp rows: no counterpart in biorbd
+        ratio = row.ms_per_frame / peer.ms_per_frame
+        lines.append(f'time per frame: kc_ros {label} {row.ms_per_frame:.3f} ms, biorbd EKF '
+                     f'{peer.ms_per_frame:.3f} ms, ratio {ratio:.2f}')
+    return '\n'.join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--seeds', type=int, nargs='+', default=[0, 1])
@@ -44,8 +64,9 @@ def main(argv=None):
     ap.add_argument('--duration', type=float, default=4.0, help='seconds at 100 Hz')
     ap.add_argument('--cutoffs', type=float, nargs='*', default=[6.0, 3.0],
                     help='kcp cut-off frequencies, Hz')
-    ap.add_argument('--methods', nargs='*', default=[],
-                    help='extra kc_ros methods, run with their default parameters (e.g. ekf)')
+    ap.add_argument('--methods', nargs='*', default=['ekf'],
+                    help='extra kc_ros methods, run with their default parameters '
+                         '(default: ekf; its time per frame is compared with biorbd\'s)')
     ap.add_argument('--angle-weight', type=float, default=1.0,
                     help='weight of the raw angles in the kc_ros model (1 = file default)')
     ap.add_argument('--sweep', action='store_true', help="also print biorbd's noise sweep")
@@ -67,6 +88,7 @@ def main(argv=None):
         all_rows.append(rows)
         print(f'seed {seed}')
         print(table(rows))
+        print(timing(rows, runs))
         print()
     if len(all_rows) > 1:
         # The biorbd row's noise factor may differ between seeds: label it generically.

@@ -42,6 +42,7 @@ _REPARTITION_GROWTH = 3.0
 _CONDITION_DROP = 0.2
 # Frames after a (re)start whose innovations do not count in the likelihood.
 _BURN_IN = 10
+_potrf, _potrs = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dpotrs
 
 __all__ = ['ModelEKF', 'partition']
 
@@ -79,6 +80,7 @@ class ModelEKF:
         self.nearest_frames = 0   # frames whose update had to be projected (`nearest`)
         self.solver = KinematicSolver(model, projector)
         self._process_key = None
+        self._pp_cache = None     # (P, F, F P F^T + Q) of the coming frame
         self.last_T, self.last_rcond = None, 1.0
         self.factors = None       # marker factors of the last update (0 = not used)
         self.loglik = 0.0         # log-likelihood of the innovations (after a burn-in)
@@ -148,11 +150,20 @@ class ModelEKF:
         """The predicted consistent-to-O(h^3) configuration of the next frame."""
         return self.q + h * self.qd + (0.5 * h * h) * self.qdd
 
+    def _predicted_covariance(self, h):
+        """F P F^T + Q over h seconds (kept for the frame: the gate asks first, then `step`)."""
+        F, Q = self._process(h)
+        hit = self._pp_cache
+        if hit is not None and hit[0] is self.P and hit[1] is F:
+            return hit[2]
+        Pp = F @ self.P @ F.T + Q
+        self._pp_cache = (self.P, F, Pp)
+        return Pp
+
     def predicted_marker_sd(self, h):
         """Standard deviation of each predicted marker position (m), shape (n_markers,)."""
-        F, Q = self._process(h)
         k = self.ind.size
-        Pp = (F @ self.P @ F.T + Q)[:k, :k]
+        Pp = self._predicted_covariance(h)[:k, :k]
         Tm = self.T[:self._marker_cols]
         var = ((Tm @ Pp) * Tm).sum(axis=1).reshape(self.model.n_markers, -1).sum(axis=1)
         return np.sqrt(np.maximum(var, 0.0))
@@ -177,9 +188,9 @@ class ModelEKF:
 
         """
         self._since_start += 1
-        F, Q = self._process(h)
+        F, _ = self._process(h)
         xp = F @ self.x
-        Pp = F @ self.P @ F.T + Q
+        Pp = self._predicted_covariance(h)
         q_pred = self.prediction(h)
         x, P, proj, loglik, projected = self._measure(xp, Pp, q_pred, markers, factors)
         self.factors = factors
@@ -225,14 +236,16 @@ class ModelEKF:
             R = self.r / np.repeat(factors, dim)[rows]
             PHt = Pp[:, :k] @ H.T
             S = H @ PHt[:k] + np.diag(R)
-            try:
-                cf = scipy.linalg.cho_factor(S, check_finite=False)
-                K = scipy.linalg.cho_solve(cf, PHt.T, check_finite=False).T
+            # LAPACK's Cholesky and its solve, as scipy.linalg.cho_factor / cho_solve call
+            # them (upper factor), without their wrappers' checks
+            U, info = _potrf(S, lower=False, clean=False)
+            if info == 0:
+                K = _potrs(U, PHt.T, lower=False)[0].T
                 # log N(y; 0, S), for the choice of the noise levels ('auto')
-                loglik = -0.5 * (2.0 * np.log(np.diag(cf[0])).sum()
-                                 + y @ scipy.linalg.cho_solve(cf, y)
+                loglik = -0.5 * (2.0 * np.log(np.diag(U)).sum()
+                                 + y @ _potrs(U, y, lower=False)[0]
                                  + y.size * math.log(2.0 * math.pi))
-            except np.linalg.LinAlgError:
+            else:      # S not positive definite (cho_factor's LinAlgError)
                 K = PHt @ np.linalg.pinv(S)
             x = xp + K @ y
             P = Pp - K @ PHt.T

@@ -10,6 +10,9 @@ Phi_q qdot = 0 and Phi_q qddot = -Phidot_q qdot with qdot[z] = zdot, qddot[z] = 
 the outputs satisfy the constraints at all three levels. Redundant constraints (every
 pair of a rigid body of four or more points) are reduced to a square, regular row block.
 
+With numba the Newton iteration runs compiled (`kc_ros.core.ekf_kernels.kinematic_solve`,
+LAPACK's LU as here: the same numbers to the last bit); the rates and T stay here.
+
 The independent coordinates are the model's ``drivers`` when they determine the rest
 (the four-bar's crank), otherwise a coordinate partition (Wehage and Haug, 1982): the
 columns of Phi_q that are not pivots of a column-pivoted QR factorisation, point
@@ -29,6 +32,7 @@ _REDUNDANT_SLACK = 100.0
 _HALVINGS = 4
 # Angle columns are scaled by this before the pivoted QR, so that angles become dependent.
 _ANGLE_PREFERENCE = 1e3
+_getrf, _getrs = scipy.linalg.lapack.dgetrf, scipy.linalg.lapack.dgetrs
 
 
 def partition(J, angle_columns, drivers=(), tol=1e-9):
@@ -97,10 +101,12 @@ class KinematicSolver:
         self.cons = model.constraints
         self._marker_cols = model.n_markers * model.dimension
         self._dep_key = self._dep = None
-        self._evaluate = self._convective_kernel = None
+        self._evaluate = self._convective_kernel = self._solve_kernel = None
         if projector.compiled:
             from kc_ros.core._kernels import convective, evaluate
+            from kc_ros.core.ekf_kernels import kinematic_solve
             self._evaluate, self._convective_kernel = evaluate, convective
+            self._solve_kernel = kinematic_solve
         self._kargs = projector.kernel_args
 
     def constraints(self, q, want_jac=True):
@@ -184,6 +190,8 @@ class KinematicSolver:
             Reciprocal condition number of the dependent block (0 where unconverged).
 
         """
+        if self._solve_kernel is not None:
+            return self._solve_compiled(z, zd, zdd, q_start, ind, T_last)
         n, k = self.model.n_coords, ind.size
         q = np.array(q_start, float)
         q[ind] = z
@@ -241,19 +249,63 @@ class KinematicSolver:
                    float(np.linalg.norm(J @ qdd + c)))
             rcond = self.rcond(lu, J, dep, rows) if lu is not None else 1.0
         else:
-            # Reported unconverged; the outputs stay finite: the last iterate (or the
-            # start) and the rates through the last frame's T.
-            if not np.isfinite(q).all():
-                q = np.array(q_start, float)
-                q[ind] = z
-            if T_last is not None and T_last.shape[1] == k:
-                T = T_last
-            qd, qdd = T @ zd, T @ zdd
-            phi, J = self.constraints(q)
-            res = (float(np.linalg.norm(phi)), float(np.linalg.norm(J @ qd)), np.nan)
+            q, qd, qdd, T, res = self._unconverged(q, z, zd, zdd, q_start, ind, T, T_last)
             rcond = 0.0
         proj = Projection(q, qd, qdd, np.zeros(self.cons.n_constraints), *res, iterations,
                           converged, np.zeros(n, bool))
+        return proj, T, rcond
+
+    def _unconverged(self, q, z, zd, zdd, q_start, ind, T, T_last):
+        """
+        What an unconverged solve reports; the outputs stay finite: the last iterate (or
+        the start) and the rates through the last frame's T.
+        """
+        if not np.isfinite(q).all():
+            q = np.array(q_start, float)
+            q[ind] = z
+        if T_last is not None and T_last.shape[1] == ind.size:
+            T = T_last
+        qd, qdd = T @ zd, T @ zdd
+        phi, J = self.constraints(q)
+        return q, qd, qdd, T, (float(np.linalg.norm(phi)), float(np.linalg.norm(J @ qd)), np.nan)
+
+    def _solve_compiled(self, z, zd, zdd, q_start, ind, T_last):
+        """`solve` with its Newton iteration compiled (`kc_ros.core.ekf_kernels`)."""
+        z = np.ascontiguousarray(z, float)
+        q_start = np.asarray(q_start, float)
+        if self._dep_key != ind.tobytes():
+            q = q_start.copy()
+            q[ind] = z
+            self.blocks(ind, self.jacobian(q))
+        dep, rows = self._dep
+        q, phi, J, A, iterations, converged = self._solve_kernel(
+            q_start, z, ind, dep, rows, self.projector.phi_tol, _NEWTON_ITERATIONS, _HALVINGS,
+            _REDUNDANT_SLACK, *self._kargs)
+        n, k = q.size, ind.size
+        T = np.zeros((n, k))
+        T[ind, np.arange(k)] = 1.0
+        if converged:
+            # as `solve` from here: LAPACK's LU of the block at the solution (lu_factor's
+            # dgetrf, lu_solve's dgetrs)
+            lu, piv, _ = _getrf(A)
+            if dep.size:
+                T[dep] = -_getrs(lu, piv, J[np.ix_(rows, ind)])[0]
+            qd = T @ zd
+            c = self.convective(q, qd)
+            qdd = T @ zdd
+            if dep.size:
+                qdd[dep] -= _getrs(lu, piv, c[rows])[0]
+            res = (float(np.linalg.norm(phi)), float(np.linalg.norm(J @ qd)),
+                   float(np.linalg.norm(J @ qdd + c)))
+            rcond = 1.0
+            if dep.size:
+                anorm = np.abs(A).sum(axis=0).max()
+                rcond = float(scipy.linalg.lapack.dgecon(lu, anorm, norm='1')[0])
+        else:
+            q, qd, qdd, T, res = self._unconverged(q, z, zd, zdd, q_start, ind, T, T_last)
+            rcond = 0.0
+        proj = Projection(q, qd, qdd, np.zeros(self.cons.n_constraints), *res, iterations,
+                          bool(converged), np.zeros(n, bool))
         return proj, T, rcond
 
     def nearest(self, q, qd, qdd):
