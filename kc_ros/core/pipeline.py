@@ -29,11 +29,13 @@ from kc_ros.core.estimates import (  # noqa: F401
 from kc_ros.core.estimators import (  # noqa: F401
     EkfPath, FrameProjection, KalmanPath, NewmarkPath, outlier_factors, Track)
 from kc_ros.core.frames import check_frame, check_markers, FrameBuilder
+from kc_ros.core.labelling import Labeller
 from kc_ros.core.model import calibrate
 from kc_ros.core.params import AUTO, load_params
 from kc_ros.core.pipeline_tuning import TuningMixin
-from kc_ros.core.projector import Projector
+from kc_ros.core.kc_projector import make_projector
 from kc_ros.core.smoother import NewmarkSmoother
+from kc_ros.core.trial import compiled_step, push_batch, run_trial
 
 
 class Pipeline(TuningMixin):
@@ -48,8 +50,9 @@ class Pipeline(TuningMixin):
         Defaults if omitted (`load_params`).
     zero_lag : bool
         Offline: smooth the whole trial both ways (`flush` returns every frame).
-    background_tuning : bool
-        Live: choose the 'auto' values in a thread once ``tuning.frames`` frames are held,
+    background_tuning : bool or 'process'
+        Live: choose the 'auto' values in a thread (in a worker process with 'process',
+        `kc_ros.core.tuning_worker`) once ``tuning.frames`` frames are held,
         go on holding frames meanwhile, and release them all with the first `push` after
         the search ended (the node: no pause of the stream). Off, `push` searches in
         place. The values chosen are the same.
@@ -61,7 +64,8 @@ class Pipeline(TuningMixin):
     """
 
     def __init__(self, model, params=None, zero_lag=False, background_tuning=False):
-        self.background_tuning = bool(background_tuning)
+        self.background_tuning = 'process' if background_tuning == 'process' else \
+            bool(background_tuning)
         self.params = params if params is not None else load_params()
         p = self.params
         self.method = p['method']
@@ -92,6 +96,9 @@ class Pipeline(TuningMixin):
         self._noise = {n: (None if p[n] == 'auto' else float(p[n]))
                        for n in ('kalman.measurement_noise', 'kalman.process_noise')}
         self._use_model(model)
+        # input.labelling repair / full: the frame's labels before anything else (full takes
+        # a cloud of any number of points in any order)
+        self.labeller = None if p['input.labelling'] == 'off' else Labeller(model, p)
         self.reset()
 
     def _use_model(self, model):
@@ -103,9 +110,9 @@ class Pipeline(TuningMixin):
         if model.needs_calibration:
             self.projector = None
             return
-        self.projector = Projector(model, 'kcp' if self.method == 'ekf' else self.method,
-                                   p['projection.penalty'], p['projection.tolerance'],
-                                   p['projection.max_iterations'])
+        self.projector = make_projector(model, 'kcp' if self.method == 'ekf' else self.method,
+                                        p['projection.penalty'], p['projection.tolerance'],
+                                        p['projection.max_iterations'])
         self._frames = FrameBuilder(model, self.max_gap, p['input.max_distance'])
         self._track = Track(self._frames.first_guess, model, self._frames.angles)
         self._projection = FrameProjection(model, self.projector, self.outlier_threshold,
@@ -137,6 +144,8 @@ class Pipeline(TuningMixin):
         self._releasing = False  # values chosen, held frames still being processed
         self._late_drops = []
         self._tuned_now = not self.auto
+        if getattr(self, 'labeller', None) is not None:
+            self.labeller.reset()
         if self._estimator is not None:
             self._frames.reset()
             self._track.reset()
@@ -249,7 +258,8 @@ class Pipeline(TuningMixin):
         t : float
             Capture time, seconds; must increase from frame to frame.
         markers : ndarray, shape (n_markers, 3)
-            Metres, in model marker order; NaN (any component) = missing.
+            Metres, in model marker order; NaN (any component) = missing. With
+            ``input.labelling: full``, shape (n_points, 3): a cloud in any order.
         weights : ndarray, shape (n_markers,), optional
             Per-marker weight factors for this frame (0 = ignore the marker).
         tag : object, optional
@@ -267,6 +277,8 @@ class Pipeline(TuningMixin):
             If the frame cannot be used (the stream state is left unchanged).
 
         """
+        if self.labeller is not None:
+            markers = self.labeller.label(t, markers, self._track, self._t_newest)
         t, m = self.check_frame(t, markers)
         if self.projector is None:
             self._collect_calibration(t, m)
@@ -304,7 +316,34 @@ class Pipeline(TuningMixin):
         if not self.immediate:
             raise KcError('Pipeline.step needs smoother.lag_frames 0 and no auto value; '
                           'use push() and flush()')
+        if weights is None:
+            est = compiled_step(self, t, markers)    # an ordinary frame: compiled
+            if est is not None:
+                return est
         return self.push(t, markers, weights)[0]
+
+    def push_batch(self, t, markers, tags=None):
+        """
+        Push many frames (the stream goes on: no reset, no flush), as `push` of each would.
+
+        Runs of ordinary frames go the compiled way (`kc_ros.core.frame_path`), the others
+        through `push`; the results are the same.
+
+        Parameters
+        ----------
+        t : ndarray, shape (n,)
+        markers : ndarray, shape (n, n_markers, 3)
+        tags : sequence of n tags, optional
+            ``Estimate.tag`` of each frame (None for all if omitted).
+
+        Returns
+        -------
+        BatchOut
+            ``outputs`` (a `Trajectory` of the estimates out, or None), their ``tags``,
+            and the frames ``dropped`` as (tag, FrameError), in input order.
+
+        """
+        return push_batch(self, t, markers, tags)
 
     def flush(self):
         """Estimates of the frames still held (the last ``lag_frames``, or all offline)."""
@@ -327,7 +366,10 @@ class Pipeline(TuningMixin):
     # -- a whole trial ------------------------------------------------------------------
     def run(self, t, markers, weights=None):
         """
-        Process a whole trial with the same loop as `push` (the state is reset first).
+        Process a whole trial as `push` would (the state is reset first).
+
+        Without weights, through the loop of `push_batch` (runs of ordinary frames
+        compiled, `kc_ros.core.frame_path`); with them, frame by frame.
 
         Parameters
         ----------
@@ -342,6 +384,8 @@ class Pipeline(TuningMixin):
 
         """
         self.reset()
+        if weights is None:
+            return run_trial(self, t, markers)   # runs of ordinary frames compiled
         estimates, dropped = [], []
         for k in range(len(t)):
             try:

@@ -3,8 +3,9 @@ The 'auto' values of a `kc_ros.core.pipeline.Pipeline`: frames held, the search,
 
 While a stream has 'auto' values to choose, `Pipeline.push` holds its frames; once
 ``tuning.frames`` are in, the values are chosen on them (`kc_ros.core.autotune.choose`), in
-place or in a background thread (``background_tuning``), and the held frames are then
-processed with them, oldest first.
+place, in a background thread or in a worker process (``background_tuning``,
+`kc_ros.core.tuning_worker`), and the held frames are then processed with them, oldest
+first.
 """
 
 import collections
@@ -12,6 +13,7 @@ import math
 import threading
 import time
 
+from kc_ros.core import tuning_worker
 from kc_ros.core.autotune import choose
 from kc_ros.core.errors import FrameError
 
@@ -37,9 +39,12 @@ class TuningMixin:
         return self._release_some() if self._releasing else []
 
     def _start_tuner(self):
-        """Choose the 'auto' values in a thread; frames go on being held meanwhile."""
+        """Choose the 'auto' values in a thread or process; frames go on being held meanwhile."""
         held = list(self._held)
         result = {}
+        if self.background_tuning == 'process':   # the worker: kc_ros.core.tuning_worker
+            self._tuner, self._tuner_result = tuning_worker.submit(self, held, result), result
+            return
 
         def job():
             try:
