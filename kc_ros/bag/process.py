@@ -15,15 +15,18 @@ from std_msgs.msg import Header
 from kc_ros.bag.common import (absolute_topic, as_model, as_params, INPUT_TOPIC, NODE_NAME,
                                OUTPUT_TOPICS, Progress, VIEW_TOPICS)
 from kc_ros.bag.input_checks import LogOrder, no_frames, NoFramesError
+from kc_ros.bag.process_batch import BatchLoop, LogTimes
 from kc_ros.core.errors import BagError
 from kc_ros.core.pipeline import Pipeline
 from kc_ros.core.stats import recovery_report
 from kc_ros.core.stream import Stream
 from kc_ros.io.bagio import BagReader, BagWriter
+from kc_ros.io.bulk_read import bulk_readable
 from kc_ros.io.cdr import CdrCloud, cloud_from_cdr, FrameEncoder
+from kc_ros.io.cdr_diagnostics import diagnostics_cdr
 from kc_ros.io.cdr_message import serialize
 from kc_ros.io.mocap_trial import FrameWindow
-from kc_ros.ros.conversions import diagnostics_from_stats, stamp_from_ns, stamp_to_ns, stamp_to_sec
+from kc_ros.ros.conversions import stamp_from_ns, stamp_to_ns, stamp_to_sec
 from kc_ros.ros.inputs import MarkerInput, MESSAGE_TYPES, MOCAP4R2, POINTCLOUD
 from kc_ros.ros.views import ViewBuilder
 
@@ -123,7 +126,7 @@ class ProcessSummary:
 
 
 def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC, force=False,
-            progress=None, zero_lag=False, start=None, end=None, views=False):
+            progress=None, zero_lag=False, start=None, end=None, views=False, batch=True):
     """
     Run the node's pipeline over every frame of a bag and write the outputs beside the input.
 
@@ -156,6 +159,10 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         Also write the node's views (`kc_ros.ros.views`: consistent/skeleton, poses,
         joint_states, joint_accelerations); off by default: they cost more per frame
         than the pipeline.
+    batch : bool
+        Read, decode, push, encode and write in blocks (`kc_ros.bag.process_batch`; the same
+        output), where it applies: a PointCloud2 input topic in an indexed bag, no window,
+        no views. False: message by message.
 
     Returns
     -------
@@ -202,7 +209,9 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
     summary.input, summary.output = str(in_path), str(out_path)
     bar = Progress(topics[input_topic].message_count, enabled=progress)
     start = time.perf_counter()
-    writer = BagWriter(out_path, force=force)
+    bulk = (batch and not views and run.input.kind == POINTCLOUD and window.whole
+            and params['input.labelling'] != 'full' and bulk_readable(reader.mcap_summary))
+    writer = BagWriter(out_path, force=force, bulk=bulk)
     try:
         for topic in topics:
             if topic not in OUTPUT_TOPICS:
@@ -213,8 +222,14 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
         write = writer.write_serialized
         log_ns = 0
         order = LogOrder(in_path, input_topic, reader.summary()['indexed'])
-        for topic, data, log_ns, publish_ns in window.messages(reader.messages(decode=False),
-                                                               input_topic):
+        loop = BatchLoop(run, writer, in_path, reader.mcap_summary, {
+            t: 'replace' if t in OUTPUT_TOPICS else 'frame' if t == input_topic else 'copy'
+            for t in topics}, params) if bulk else None
+        if bulk:
+            log_ns = loop.messages(bar)
+            summary.replaced, summary.messages_copied = loop.replaced, loop.copied
+        for topic, data, log_ns, publish_ns in () if bulk else window.messages(
+                reader.messages(decode=False), input_topic):
             if topic in OUTPUT_TOPICS:
                 summary.replaced += 1
                 continue
@@ -227,7 +242,7 @@ def process(in_path, out_path, params=None, model=None, input_topic=INPUT_TOPIC,
                 bar.update(run.stream.frames_in)
         if not run.stream.frames_in:
             raise NoFramesError(no_frames(in_path, input_topic, topics))
-        for out_topic, out_data, log_ns in run.finish(log_ns):
+        for out_topic, out_data, log_ns in loop.finish(log_ns) if bulk else run.finish(log_ns):
             write(out_topic, out_data, log_ns, log_ns)
         summary.wall_s = time.perf_counter() - start
         summary.window = window.report()
@@ -268,7 +283,7 @@ class _Run:
         self.input_topic = input_topic
         self._last_log = 0   # log ns of the last frame with outputs
         self._lag = None if zero_lag else params['smoother.lag_frames']
-        self._logs = []      # log ns of each input frame pushed
+        self._logs = LogTimes()   # log ns of each input frame pushed
         self._index = {}     # its stamp (ns) -> position in _logs
 
     def frame(self, data, log_ns):
@@ -337,10 +352,8 @@ class _Run:
         return out
 
     def _diagnostics(self, values, tag):
-        self.summary.diagnostics += 1
-        msg = diagnostics_from_stats(values, stamp_from_ns(tag[0]), '/' + NODE_NAME,
-                                     self.input_topic)
-        return serialize(msg)
+        self.summary.diagnostics += 1   # the bytes of diagnostics_from_stats's message
+        return diagnostics_cdr(values, tag[0], '/' + NODE_NAME, self.input_topic)
 
     def finish(self, log_ns=None):
         """

@@ -10,6 +10,8 @@ is complete only once closed, so it gets the closing one alone. The layout follo
 yaml-cpp's output (indented sequences, ``""`` and ``~``).
 """
 
+import copy
+import functools
 import os
 
 import yaml
@@ -47,8 +49,15 @@ _Dumper.add_representer(type(None),
 
 def _profiles(metadata):
     """The channel's offered QoS profiles as version 9 lists them (every key, names)."""
+    text = metadata.get('offered_qos_profiles', '')
+    return copy.deepcopy(_profiles_of(text if isinstance(text, str) else ''))
+
+
+@functools.lru_cache(maxsize=64)
+def _profiles_of(text):
+    """`_profiles` of an ``offered_qos_profiles`` text (topics of a bag share a few)."""
     try:
-        offers = qos_profiles_from_metadata(metadata)
+        offers = qos_profiles_from_metadata(text)
     except (ValueError, yaml.YAMLError):   # unreadable: rosbag2 lists none then
         return []
     out = []

@@ -63,6 +63,7 @@ class BagReader:
         except _CORRUPT as exc:
             raise BagError(f'{self.path}: corrupt MCAP header or summary: {exc}') from exc
         self._indexed = summary is not None and summary.statistics is not None
+        self.mcap_summary = summary   # the ``mcap`` summary (None: none), for bulk reads
         if self._indexed:
             stats = summary.statistics
             self._schemas, self._channels = summary.schemas, summary.channels

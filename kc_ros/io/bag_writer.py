@@ -6,7 +6,9 @@ definition text (`kc_ros.io.bag_types.message_definition`); per topic a channel 
 encoding ``cdr`` and the ``offered_qos_profiles`` YAML ``ros2 bag play`` reads
 (`kc_ros.io.qos.qos_yaml`); zstd chunks; on close, the ``rosbag2`` metadata record
 (`kc_ros.io.bag_metadata`: rosbag2's bag metadata YAML, ``ros_distro`` included). CDR
-comes from ``rclpy.serialization``, the container from the ``mcap`` package.
+comes from ``rclpy.serialization``, the container from the ``mcap`` package, or with
+``bulk=True`` from `kc_ros.io.mcap_bulk.ChunkWriter` (the same bytes, and `write_block`
+for many messages at once).
 """
 
 import json
@@ -14,12 +16,14 @@ from pathlib import Path
 
 from mcap import __version__ as _mcap_version
 from mcap.writer import CompressionType, Writer
+import numpy as np
 from rclpy.serialization import serialize_message
 
 from kc_ros.core.atomic import AtomicFile
 from kc_ros.core.errors import BagError
 from kc_ros.io.bag_metadata import METADATA_KEY, METADATA_NAME, rosbag2_metadata
 from kc_ros.io.bag_types import ChannelInfo, interface_file, message_definition, type_name
+from kc_ros.io.mcap_bulk import ChunkWriter
 from kc_ros.io.qos import qos_yaml
 
 
@@ -33,11 +37,13 @@ class BagWriter:
     leaves ``path`` untouched; so does a failing write or `close` (a full disk: a
     ``BagError``). An existing ``path`` (or a symlink there) is refused unless ``force``.
     ``compression``: 'zstd' (rosbag2's default), 'lz4' or 'none'; ``chunk_size`` in
-    bytes (rosbag2's default 768 KiB).
+    bytes (rosbag2's default 768 KiB). ``bulk``: write with `kc_ros.io.mcap_bulk.ChunkWriter`
+    (the file the ``mcap`` writer gives for the same messages), which adds `write_block`.
 
     """
 
-    def __init__(self, path, *, force=False, compression='zstd', chunk_size=768 * 1024):
+    def __init__(self, path, *, force=False, compression='zstd', chunk_size=768 * 1024,
+                 bulk=False):
         kinds = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                  'none': CompressionType.NONE}
         if compression not in kinds:
@@ -50,8 +56,13 @@ class BagWriter:
             raise self._error(exc) from exc
         self._file = self._out.file
         try:
-            self._writer = Writer(self._file, chunk_size=chunk_size,
-                                  compression=kinds[compression])
+            if bulk:
+                self._writer = ChunkWriter(self._file, chunk_size=chunk_size,
+                                           compression='' if compression == 'none'
+                                           else compression)
+            else:
+                self._writer = Writer(self._file, chunk_size=chunk_size,
+                                      compression=kinds[compression])
             self._writer.start(profile='ros2',
                                library=f'kc_ros bagio; mcap-python {_mcap_version}')
         except BaseException as exc:
@@ -150,6 +161,39 @@ class BagWriter:
         else:
             times[0], times[1] = min(times[0], log_time), max(times[1], log_time)
 
+    def has_topic(self, topic):
+        """Whether ``topic`` was added."""
+        return topic in self._channels
+
+    def channel_id(self, topic):
+        """The channel id of a topic added (for the `MessageBlock` of `write_block`)."""
+        return self._entry(topic)[0]
+
+    def write_block(self, block):
+        """
+        Write a `kc_ros.io.mcap_bulk.MessageBlock` (channel ids of `channel_id`; serialized
+        bytes, each with a record head's room before it) in its order (``bulk`` only).
+        """
+        self._check_open()
+        if not isinstance(self._writer, ChunkWriter):
+            raise BagError(f'{self.path}: write_block needs a bag writer made with bulk=True')
+        if not len(block):
+            return
+        if block.log.min() < 0 or block.publish.min() < 0:
+            raise ValueError('times must be non-negative ns')
+        try:
+            self._writer.add_block(block)
+        except OSError as exc:
+            self.abort()
+            raise self._error(exc) from exc
+        by_id = {entry[0]: entry for entry in self._channels.values()}
+        ids, counts = np.unique(block.channel, return_counts=True)
+        for ch, n in zip(ids.tolist(), counts.tolist()):
+            by_id[ch][2] += n
+        lo, hi = int(block.log.min()), int(block.log.max())
+        times = self._times
+        self._times = [lo, hi] if times is None else [min(times[0], lo), max(times[1], hi)]
+
     def _entry(self, topic):
         self._check_open()
         if topic not in self._channels:
@@ -180,4 +224,6 @@ class BagWriter:
     def abort(self):
         """Discard the bag: close and remove the temporary file; ``path`` is not touched."""
         self._open = False
+        if isinstance(getattr(self, '_writer', None), ChunkWriter):
+            self._writer.close()    # its thread stops writing first
         self._out.abort()

@@ -16,7 +16,11 @@ This module gathers the names of the modules that implement it:
 * `kc_ros.io.bag_types`: type names, message classes and definitions (`type_name`,
   `message_class`, `message_definition`), `TopicInfo` and `ChannelInfo`;
 * `kc_ros.io.qos`: the QoS metadata (`qos_yaml`, `qos_profiles_from_metadata`,
-  `qos_profile_from_metadata`).
+  `qos_profile_from_metadata`);
+* in bulk, for ``kc_bag process``: `kc_ros.io.bulk_read` (an indexed bag's messages as
+  blocks of arrays), `kc_ros.io.mcap_bulk` (`ChunkWriter`, the file of the ``mcap``
+  writer from such blocks; ``BagWriter(..., bulk=True)``), `kc_ros.io.cdr_bulk` (clouds
+  decoded and outputs encoded many at once) and `kc_ros.io.cdr_diagnostics`.
 """
 
 from kc_ros.io.bag_reader import BagReader

@@ -6,6 +6,9 @@ QoS of bag topics: the ``offered_qos_profiles`` channel metadata of rosbag2.
 `qos_profile_from_metadata` chooses the QoS to replay a topic with, as ``ros2 bag play``.
 """
 
+import copy
+import functools
+
 import yaml
 
 # RMW_DURATION_INFINITE: what the graph reports for an unset deadline, lifespan, lease
@@ -54,10 +57,17 @@ def qos_yaml(qos='reliable', depth=10):
     return '- ' + '\n  '.join(lines)
 
 
+@functools.lru_cache(maxsize=64)
+def _parsed(text):
+    """The YAML of an ``offered_qos_profiles`` text (libyaml's parser where installed; the
+    topics of a bag share a few texts)."""
+    return yaml.load(text, Loader=getattr(yaml, 'CSafeLoader', yaml.SafeLoader))
+
+
 def qos_profiles_from_metadata(metadata):
     """List of profile dicts from channel metadata (dict) or ``offered_qos_profiles`` text."""
     text = metadata.get('offered_qos_profiles', '') if isinstance(metadata, dict) else metadata
-    profiles = yaml.safe_load(text) if text else []
+    profiles = copy.deepcopy(_parsed(text)) if text else []
     if not isinstance(profiles, list) or not all(isinstance(p, dict) for p in profiles):
         raise ValueError('offered_qos_profiles is not a list of QoS profiles')
     for profile in profiles:
