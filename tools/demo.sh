@@ -7,6 +7,7 @@ cd "$ROOT"
 OUT=${KC_DEMO_OUT:-$ROOT/out}
 NOISE=${1:-sinusoidal}
 mkdir -p "$OUT"
+kc_bag warm   # the kernels, compiled once per install (tools/env.sh did it the first time)
 kc_bag fourbar "$OUT/fourbar_$NOISE.mcap" --noise "$NOISE" --seed 0 --force
 kc_bag process "$OUT/fourbar_$NOISE.mcap" "$OUT/fourbar_${NOISE}_kcp.mcap" \
   --params config/kc_node.yaml --force

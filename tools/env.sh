@@ -17,6 +17,7 @@ if [ ! -f "$VENV/.kc_ros_installed" ] || [ "$ROOT/setup.py" -nt "$VENV/.kc_ros_i
   "$VENV/bin/python" -c "import kc_ros, rclpy, numba" \
     || { echo "kc_ros: the installation into $VENV failed (see above)" >&2; return 1; }
   touch "$VENV/.kc_ros_installed"
+  rm -f "$VENV/.kc_ros_warm"   # a new install: compile the kernels again (below)
 fi
 export PATH="$VENV/bin:$PATH"
 # rclpy and ament_index need these outside a sourced ROS workspace.
@@ -32,3 +33,20 @@ if [ -f "$VENV/.kc_ros2_tools" ] && [ -f "$VENV/../ros2_ws/install/local_setup.b
     *) source "$VENV/../ros2_ws/install/local_setup.bash" ;;
   esac
 fi
+# numba's compiled kernels (cache=True) go to a folder of the venv: writable wherever the
+# package is installed; `kc_bag warm` fills it once per install, so no first run compiles.
+# numba checks a cached kernel against its own file only, not the kernels it calls from
+# other modules: the cache is keyed here by the sources of kc_ros/core, and a folder of
+# ours is emptied when they change (a folder given in NUMBA_CACHE_DIR is left alone).
+if [ -z "${NUMBA_CACHE_DIR:-}" ]; then
+  export NUMBA_CACHE_DIR="$VENV/numba_cache"
+  KC_OWN_CACHE=1
+fi
+KC_SOURCES_ID=$(cat "$ROOT"/kc_ros/core/*.py "$ROOT"/kc_ros/core/estimators/*.py | cksum)
+if [ "$(cat "$VENV/.kc_ros_warm" 2>/dev/null)" != "$KC_SOURCES_ID" ]; then
+  [ -n "${KC_OWN_CACHE:-}" ] && rm -rf "$NUMBA_CACHE_DIR"
+  echo "== compiling the kernels once (kc_bag warm, into $NUMBA_CACHE_DIR; about 2 minutes)"
+  "$VENV/bin/python" -m kc_ros.bag warm && echo "$KC_SOURCES_ID" > "$VENV/.kc_ros_warm" \
+    || echo "kc_ros: kc_bag warm failed: the first run will compile the kernels" >&2
+fi
+unset KC_OWN_CACHE KC_SOURCES_ID

@@ -93,6 +93,7 @@ def _parser():
     p.add_argument('input', metavar='OUT', help='a processed four-bar bag')
     p.add_argument('--json', action='store_true', help='print JSON')
 
+    sub.add_parser('warm', help="compile the kernels into numba's cache (once per install)")
     p = sub.add_parser('info', help='topics, types, counts, duration, rate')
     p.add_argument('input', metavar='FILE')
     p.add_argument('--json', action='store_true', help='print JSON')
@@ -170,7 +171,7 @@ def _parser():
 
 VERBS = {'process': 'process', 'fourbar': 'fourbar', 'score': 'score', 'info': 'info',
          'import': 'mocap_import', 'plot': 'plot', 'calibrate': 'calibrate',
-         'replay': 'replay', 'record': 'record'}
+         'replay': 'replay', 'record': 'record', 'warm': 'warm'}
 
 
 def _process_form(args, parser):

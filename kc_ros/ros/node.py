@@ -16,7 +16,6 @@ node itself, each with one line ``kc_node: not starting: ...`` (or ``kc_node: st
 ...``) on stderr; ``--debug`` before ``--ros-args`` (or ``KC_DEBUG=1``) adds the traceback.
 """
 
-import gc
 import math
 import os
 from pathlib import Path
@@ -46,11 +45,11 @@ from kc_ros.core.params import Params, PARAMS, SPEC, validate
 from kc_ros.core.pipeline import Pipeline
 from kc_ros.core.stream import Stream
 from kc_ros.core.yaml_files import load_yaml_file, short_repr
-from kc_ros.ros.conversions import (cloud_from_points, descriptors, diagnostics_from_stats,
-                                    joint_state_from_estimate, stamp_to_ns,
-                                    stamp_to_sec, trajectory_from_estimate)
+from kc_ros.core import tuning_worker
+from kc_ros.ros.conversions import descriptors, diagnostics_from_stats, stamp_to_ns, stamp_to_sec
 from kc_ros.ros.inputs import MarkerInput
-from kc_ros.ros.views import TOPICS as VIEW_TOPICS, ViewBuilder
+from kc_ros.ros.node_runtime import FrameOutput, settle_memory, spin
+from kc_ros.ros.views import TOPICS as VIEW_TOPICS
 
 # The /diagnostics timer runs at most every MIN_TICK; with a period shorter than IDLE it
 # publishes only after frames came in (at most once per frame), else every IDLE seconds.
@@ -85,8 +84,7 @@ class KcNode(Node):
         try:
             self._params = self._declare(params_dir)
             self._model = _load_model(self._params.model_path())
-            pipeline = Pipeline(self._model, self._params, background_tuning=True)
-            pipeline.warm_up()
+            pipeline = _pipeline(self._model, self._params)
             self._input = MarkerInput(self._params)   # input.*: the subscription's type
             self._input.check(self._model)
         except BaseException:
@@ -111,7 +109,7 @@ class KcNode(Node):
         self._pub.update((name, self.create_publisher(
                           kind, name, qos_out, qos_overriding_options=_QOS_OVERRIDES))
                          for name, kind in VIEW_TOPICS)   # kc_ros.ros.views
-        self._views = None   # the ViewBuilder of the model last published
+        self._output = None   # the FrameOutput of the model last published
         self._sub = self.create_subscription(self._input.msg_class, 'markers',
                                              self._on_markers, qos_in,
                                              qos_overriding_options=_QOS_OVERRIDES)
@@ -197,21 +195,11 @@ class KcNode(Node):
                 self._internal('publishing a frame', exc)
 
     def _messages(self, est):
-        """The output messages of one estimate, (topic, message), stamped with its tag."""
-        header, model = est.tag, self._stream.pipeline.model
-        return [('consistent/markers',
-                 cloud_from_points(est.points, header, status=est.point_status)),
-                ('consistent/velocities', cloud_from_points(est.point_velocities, header)),
-                ('consistent/accelerations', cloud_from_points(est.point_accelerations, header)),
-                ('joint_states', joint_state_from_estimate(est, model, header)),
-                ('consistent/coordinates', trajectory_from_estimate(est, model, header))
-                ] + self._view_messages(est, model, header)
-
-    def _view_messages(self, est, model, header):
-        """The views of an estimate (`kc_ros.ros.views`); a new model starts a new builder."""
-        if self._views is None or self._views.model is not model:
-            self._views = ViewBuilder(model)
-        return self._views.messages(est, header)
+        """The output messages of one estimate, (topic, bytes); a new model, a new encoder."""
+        model = self._stream.pipeline.model
+        if self._output is None or self._output.model is not model:
+            self._output = FrameOutput(model)
+        return self._output.serialized(est)
 
     def _drop(self, drop):
         """Log a dropped frame: a warning per reason at most once a second."""
@@ -262,8 +250,7 @@ class KcNode(Node):
             params = self._params.replace(changes)
             model = self._model if params['model'] == self._params['model'] else \
                 _load_model(params.model_path())
-            pipeline = Pipeline(model, params, background_tuning=True)
-            pipeline.warm_up()
+            pipeline = _pipeline(model, params)
             inputs = MarkerInput(params)
             inputs.check(model)
             if params['diagnostics_period'] != self._params['diagnostics_period']:
@@ -293,6 +280,15 @@ def _load_model(path):
         raise
     except Exception as exc:   # a case the model validation does not foresee
         raise ModelError(f'{path}: not a valid model file ({exc!r})') from exc
+
+
+def _pipeline(model, params):
+    """The node's pipeline: kernels loaded, the 'auto' search in a worker process (started)."""
+    pipeline = Pipeline(model, params, background_tuning='process')
+    pipeline.warm_up()
+    if pipeline.auto:
+        tuning_worker.start(pipeline)
+    return pipeline
 
 
 def _latency_ms(now_ns, msg):
@@ -344,13 +340,9 @@ def main(argv=None):
         for path in files:   # rcl read them; the bounds of every kc_ros YAML file apply too
             load_yaml_file(path, ParamError, 'parameters file')
         node = KcNode(params_dir=Path(files[-1]).resolve().parent if files else None)
-        # Everything built so far (modules, kernels, the model) lives for the whole run:
-        # keep it out of the collector's generations, whose full passes over it would
-        # otherwise pause the stream for tens of milliseconds now and then.
-        gc.collect()
-        gc.freeze()
+        settle_memory()   # what start-up built, out of the collector (node_runtime)
         running = True
-        rclpy.spin(node)
+        spin(node)
     except KcError as exc:
         return _fail(exc, exc, debug, 2)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -373,6 +365,7 @@ def _clean_up(node):
     """Destroy the node and shut rclpy down, deaf to a further Ctrl-C or SIGTERM."""
     try:
         _ignore_signals()
+        tuning_worker.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
