@@ -5,8 +5,12 @@ The project's files under git (or the tree without the venv and build folders) a
 into ``src/kc_ros`` of a fresh workspace; ``colcon build`` must install the executables in
 ``lib/kc_ros``, the launch and config files in ``share/kc_ros`` and the ament index marker;
 then ``source install/local_setup.bash && ros2 launch kc_ros kc_node.launch.py`` starts a
-node in a namespace whose outputs are checked. Skipped, with the reason, where colcon or
-the ROS 2 tools of ../shared/ros2 are not installed.
+node in a namespace whose outputs are checked. The launch file, the executable and the config
+come from the install; the Python modules from this tree (put first on PYTHONPATH): an
+installed copy of the modules would compile every numba kernel again on its first start (numba
+caches by source path; ``ros2 run kc_ros kc_bag warm`` after a build does it once, about 2
+minutes, too long for the suite). Skipped, with the reason, where colcon or the ROS 2 tools of
+../shared/ros2 are not installed.
 """
 
 import os
@@ -79,6 +83,7 @@ def test_ros2_launch_from_the_colcon_install(workspace):
     share = workspace / 'install' / 'kc_ros' / 'share' / 'kc_ros'
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     script = (f'source "{workspace}/install/local_setup.bash" && '
+              f'export PYTHONPATH="{ROOT}:$PYTHONPATH" && '
               f'echo "prefix=$(ros2 pkg prefix kc_ros)" && '
               f'exec ros2 launch kc_ros kc_node.launch.py namespace:=s1 '
               f'model:="{share}/config/fourbar.yaml"')
