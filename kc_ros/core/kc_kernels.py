@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-from kc_ros.core._kernels import convective, evaluate
+from kc_ros.core._kernels import _chol_solve, convective, evaluate
 
 _EPS = np.finfo(np.float64).eps
 
@@ -79,22 +79,6 @@ def cholesky_ratio(M, L):
             else:
                 return 0.0
     return ratio
-
-
-@njit(cache=True)
-def _chol_solve(L, b, x):
-    """L L^T x = b."""
-    n = b.size
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * x[k]
-        x[i] = s / L[i, i]
-    for i in range(n - 1, -1, -1):
-        s = x[i]
-        for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
 
 
 @njit(cache=True)

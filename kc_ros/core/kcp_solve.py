@@ -10,6 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
+from kc_ros.core._kernels import _merit
 from kc_ros.core.kcp_kernel import angle_values, convective, evaluate
 
 
@@ -205,17 +206,6 @@ def _hessian(M, mu, pairs, dim, n_pts):
             if i < n_pts and j < n_pts:
                 M[i * dim + c, j * dim + c] -= v
                 M[j * dim + c, i * dim + c] -= v
-
-
-@njit(cache=True)
-def _merit(q, q_star, w_meas, phi, lam, alpha):
-    f = 0.0
-    for i in range(q.size):
-        if w_meas[i] > 0.0:
-            f += 0.5 * w_meas[i] * (q[i] - q_star[i]) ** 2
-    for k in range(phi.size):
-        f += phi[k] * (lam[k] + 0.5 * alpha * phi[k])
-    return f
 
 
 @njit(cache=True)
