@@ -352,6 +352,7 @@ class _Run:
         return out
 
     def _diagnostics(self, values, tag):
+        values = dict(values, **self.input.report())
         self.summary.diagnostics += 1   # the bytes of diagnostics_from_stats's message
         return diagnostics_cdr(values, tag[0], '/' + NODE_NAME, self.input_topic)
 

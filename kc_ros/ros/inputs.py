@@ -149,6 +149,15 @@ class MarkerInput:
         out[bad] = np.nan
         return out
 
+    def report(self):
+        """/diagnostics key-values of the names that matched no model marker (none: {})."""
+        if not self.unknown_total:
+            return {}
+        names = ', '.join(f'{n} ({c})' for n, c in self.unknown.most_common(10))
+        more = len(self.unknown) - 10
+        return {'input.unknown_markers': str(self.unknown_total),
+                'input.unknown_names': names + (f' and {more} more' if more > 0 else '')}
+
     def _count_unknown(self, name):
         self.unknown_total += 1
         if name in self.unknown or len(self.unknown) < MAX_UNKNOWN:

@@ -233,6 +233,7 @@ class KcNode(Node):
                 return
             self._diag_received, self._idle = received, 0
             stats = self._stream.diagnostics()
+            stats.update(self._input.report())   # driver names that match no marker
             if self._fault is not None:
                 stats['internal_error.last'] = self._fault
             self._pub['/diagnostics'].publish(diagnostics_from_stats(

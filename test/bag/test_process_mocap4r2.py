@@ -91,6 +91,15 @@ def test_a_bag_of_mocap4r2_markers_equals_the_pointcloud_run(tmp_path, trial):
                   params=params)
     assert got.frames_in == ref.frames_in == len(arrays) and got.dropped == ref.dropped
     assert_same(outputs(tmp_path / 'mocap_out.mcap'), outputs(tmp_path / 'cloud_out.mcap'))
+    # the driver's marker that is not in the model is reported, not silently dropped
+    last = [m for _, m, _, _ in BagReader(tmp_path / 'mocap_out.mcap').messages(
+        ['/diagnostics'])][-1]
+    values = {kv.key: kv.value for kv in last.status[0].values}
+    assert values['input.unknown_markers'] == str(len(msgs))
+    assert values['input.unknown_names'] == f'LKNE_extra ({len(msgs)})'
+    ref_last = [m for _, m, _, _ in BagReader(tmp_path / 'cloud_out.mcap').messages(
+        ['/diagnostics'])][-1]
+    assert 'input.unknown_markers' not in {kv.key for kv in ref_last.status[0].values}
 
 
 def test_named_clouds_in_a_bag_equal_the_model_ordered_run(tmp_path, trial):
