@@ -70,9 +70,9 @@ def wait_for(condition, proc, what, timeout=60.0):
 
 @pytest.fixture(scope='module')
 def long_bag(tmp_path_factory):
-    """A four-bar bag long enough (8 s, 801 frames) that `process` runs for over a second."""
+    """A four-bar bag long enough (60 s, 6 001 frames) that `process` runs for seconds."""
     path = tmp_path_factory.mktemp('signals') / 'long.mcap'
-    assert main(['fourbar', str(path), '--noise', 'gaussian', '--duration', '8']) == 0
+    assert main(['fourbar', str(path), '--noise', 'gaussian', '--duration', '60']) == 0
     return path
 
 
