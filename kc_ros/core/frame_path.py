@@ -123,6 +123,8 @@ class FramePath:
     @classmethod
     def of(cls, pipe):
         """The pipeline's `FramePath`, or None where its configuration has none."""
+        if not pipe.compiled:
+            return None
         path = pipe.__dict__.get('_frame_path')
         if path is not None and path.projector is pipe.projector \
                 and path.estimator is pipe._estimator:

@@ -63,6 +63,10 @@ class Pipeline(TuningMixin):
 
     """
 
+    # Ordinary frames the compiled way (`kc_ros.core.frame_path`); False: all the Python
+    # way (the reference the compiled path is tested against).
+    compiled = True
+
     def __init__(self, model, params=None, zero_lag=False, background_tuning=False):
         self.background_tuning = 'process' if background_tuning == 'process' else \
             bool(background_tuning)
@@ -279,6 +283,10 @@ class Pipeline(TuningMixin):
         """
         if self.labeller is not None:
             markers = self.labeller.label(t, markers, self._track, self._t_newest)
+        if weights is None and self._tuned_now and self.lag == 0:
+            est = compiled_step(self, t, markers, tag)    # an ordinary frame: compiled
+            if est is not None:
+                return [est]
         t, m = self.check_frame(t, markers)
         if self.projector is None:
             self._collect_calibration(t, m)
@@ -316,10 +324,6 @@ class Pipeline(TuningMixin):
         if not self.immediate:
             raise KcError('Pipeline.step needs smoother.lag_frames 0 and no auto value; '
                           'use push() and flush()')
-        if weights is None:
-            est = compiled_step(self, t, markers)    # an ordinary frame: compiled
-            if est is not None:
-                return est
         return self.push(t, markers, weights)[0]
 
     def push_batch(self, t, markers, tags=None):

@@ -121,10 +121,10 @@ def run_trial(pipe, t, markers):
     return Trajectory(**holder[0].fields(r), dropped=sorted(dropped))
 
 
-def compiled_step(pipe, t, markers):
-    """`Pipeline.step` of an ordinary frame the compiled way; None: go the Python way."""
+def compiled_step(pipe, t, markers, tag=None):
+    """`Pipeline.push` of an ordinary frame the compiled way; None: go the Python way."""
     path = FramePath.of(pipe)
     if path is None:
         return None
     t, m = pipe.check_frame(t, markers)
-    return path.step(pipe, t, m, None)
+    return path.step(pipe, t, m, tag)

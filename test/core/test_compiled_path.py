@@ -25,8 +25,9 @@ WALK = ROOT.parent / 'shared' / 'data' / 'opensim_walking5.c3d'
 
 
 def reference(model, params, t, m, tags):
-    """The frames pushed one by one: (Trajectory or None, tags, [(tag, message)])."""
+    """The frames pushed one by one the Python way: (Trajectory or None, tags, drops)."""
     pipe = Pipeline(model, params)
+    pipe.compiled = False
     ests, drops = [], []
     for k in range(len(t)):
         try:
@@ -121,6 +122,7 @@ def test_fourbar_run_and_step_are_the_python_loop(fourbar):
     assert_same(compiled, pipe.run(t, m, weights=np.ones(m.shape[:2])))
     assert FramePath.of(pipe).compiled_frames > len(t) // 2
     a, b = Pipeline(model, params), Pipeline(model, params)
+    b.compiled = False
     for k in range(len(t)):
         try:
             got = a.step(t[k], m[k])
@@ -164,6 +166,7 @@ def stream_case(fourbar, batch):
     tags = [k if not np.isfinite(tk) else int(round(tk * 1e9)) for k, tk in enumerate(t)]
     params = load_params(None, {'diagnostics_period': 0.1, 'input.stamp_jump_frames': 3})
     stream = Stream(Pipeline(model, params), clock=int)
+    stream.pipeline.compiled = batch     # the per-frame reference: all the Python way
     step = (stream.push_batch if batch else stream.push_each)(t[:90], m[:90], tags[:90])
     more = (stream.push_batch if batch else stream.push_each)(t[90:], m[90:], tags[90:])
     return stream, step, more
@@ -210,6 +213,7 @@ def test_the_sparse_kcp_kernel_is_the_dense_one(fourbar):
     cm[3:6, 2] = np.nan
     for model, t, m in ((model, *faulty(t, m)), (chain_model(), ct, cm)):
         pipe = Pipeline(model, load_params(None, {}))
+        pipe.compiled = False    # every frame through the projector's kernel
         calls, kernel = [], pipe.projector._kernel
         pipe.projector._kernel = lambda *a: (calls.append(a), kernel(*a))[1]
         for k in range(len(t)):

@@ -419,12 +419,19 @@ def test_burst_faster_than_processing(shared, trial):
     shared.send(last)   # in order after the burst: every burst output came before it
     sent = shared.n_published - sent
     got = [k for k in (stamp_to_ns(c.header.stamp) for c in burst) if k in shared.coordinates]
-    after = shared.diagnostics_after(condition=lambda d: d['frames_published']
-                                     >= before['frames_published'] + len(got) + 1)
+    after = shared.diagnostics_after(condition=lambda d: d['frames_received']
+                                     + d['frames_missed'] - before['frames_received']
+                                     - before['frames_missed'] >= sent)
     received = after['frames_received'] - before['frames_received']
-    assert after['frames_published'] - before['frames_published'] == len(got) + 1
-    assert received == len(got) + 1 <= n + 1
-    assert after['frames_dropped'] == before['frames_dropped']
+    # `last` again (send) when its output was slow to come here: each copy the node takes
+    # after the first is dropped as stamp_order, nothing else is
+    again = after['frames_dropped'] - before['frames_dropped']
+    order = after.get('dropped.stamp_order', 0) - before.get('dropped.stamp_order', 0)
+    assert again == order <= sent - n - 1
+    # every other frame taken is published; the outputs the node publishes faster than this
+    # process takes them may be overwritten in the writers' keep-last history (DDS's part)
+    assert after['frames_published'] - before['frames_published'] == received - again
+    assert 0 < len(got) + 1 <= received - again <= n + 1
     assert after['frames_missed'] - before['frames_missed'] == sent - received
     assert got == sorted(got)
 
