@@ -27,6 +27,7 @@ from types import MappingProxyType
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException as TypeRefused
 from rclpy.exceptions import InvalidParameterValueException as ValueRefused
 from rclpy.exceptions import ParameterException
@@ -113,9 +114,12 @@ class KcNode(Node):
         self._sub = self.create_subscription(self._input.msg_class, 'markers',
                                              self._on_markers, qos_in,
                                              qos_overriding_options=_QOS_OVERRIDES)
+        # the timers run on the steady clock, as the periods' statistics: with use_sim_time
+        # and no /clock (or a paused one) /diagnostics still comes, and says STALE
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer, self._idle_ticks = self._diagnostics_timer(self._params['diagnostics_period'])
         # releases the frames held for 'auto' when its background search ends between frames
-        self._collector = self.create_timer(0.05, self._collect)
+        self._collector = self.create_timer(0.05, self._collect, clock=self._steady)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._warn_unknown()   # after the entities: their qos_overrides.* are declared now
         self.get_logger().info(f'model {self._params.model_path()}, method '
@@ -223,7 +227,8 @@ class KcNode(Node):
     def _diagnostics_timer(self, period):
         """The /diagnostics timer of a period, and the ticks after which an idle one publishes."""
         tick = max(period, MIN_TICK)
-        return self.create_timer(tick, self._diagnose), max(1, math.ceil(IDLE / tick - 1e-9))
+        return self.create_timer(tick, self._diagnose, clock=self._steady), \
+            max(1, math.ceil(IDLE / tick - 1e-9))
 
     def _diagnose(self):
         """Publish /diagnostics (after frames, or when idle long enough; see MIN_TICK)."""

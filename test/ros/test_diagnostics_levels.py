@@ -125,3 +125,19 @@ def test_warn_when_too_many_dropped(live, trial):
     for d in dropping:   # 2 of at most 20 frames: over 5 %
         assert d['period.dropped'] / d['period.frames'] > 0.05
     assert all(d['level'] == OK for d in periods if not d['period.dropped'])
+
+
+def test_stale_under_sim_time_without_a_clock(tmp_path):
+    """use_sim_time and no /clock: the node's time stands still, /diagnostics still comes."""
+    domain = new_domain()
+    proc = NodeProcess(tmp_path, domain, '-p', f'diagnostics_period:={PERIOD}',
+                       '-p', 'use_sim_time:=true')
+    graph = Graph(domain, proc=proc)
+    try:
+        graph.connect()
+        graph.spin_until(lambda: len(graph.diagnostics) >= 3, 20.0, 'three /diagnostics')
+        assert all(d['level'] == STALE for d in graph.diagnostics), graph.diagnostics
+        assert all(d['stamp_ns'] == 0 for d in graph.diagnostics)   # ROS time: no /clock yet
+    finally:
+        graph.close()
+        proc.kill()

@@ -217,6 +217,10 @@ def test_live_node_reads_mocap4r2_markers_as_the_pipeline(tmp_path):
             raw = np.frombuffer(bytes(cloud.data), np.uint8).reshape(-1, 32)
             np.testing.assert_allclose(raw[:, :24].copy().view('<f8'), est.points,
                                        rtol=0, atol=1e-9)
+        # the driver's marker that the model does not have, in /diagnostics
+        diag = graph.diagnostics_after(0, lambda d: d.get('input.unknown_markers', 0)
+                                       >= len(msgs), timeout=10.0)
+        assert diag['input.unknown_names'] == f"LKNE_extra ({diag['input.unknown_markers']})"
     finally:
         graph.close()
         code, err = proc.stop()
