@@ -80,6 +80,9 @@ def warm():
                     'outliers.threshold': threshold,   # 0: the compiled frame path
                     'kalman.measurement_noise': 0.01, 'kalman.process_noise': 30.0})
                 Pipeline(model, p, zero_lag=zero_lag).run(t, markers)
+    from kc_ros.core.pose_kernels import rigid_poses   # the node's consistent/poses
+    rigid_poses(np.eye(4, 3), np.array([[0, 1, 2, 3]]), np.eye(4, 3)[None], np.empty((1, 7)),
+                np.zeros(1, bool))
     with tempfile.TemporaryDirectory() as folder:   # the bag tool's own path (batched frames)
         from kc_ros.bag.fourbar import fourbar
         from kc_ros.bag.process import process

@@ -19,6 +19,7 @@ from kc_ros.ros.views import ViewBuilder
 
 ENCAPSULATION = b'\x00\x01\x00\x00'
 _I32, _U32, _F32X4 = struct.Struct('<i'), struct.Struct('<I'), struct.Struct('<4f')
+_STAMP = struct.Struct('<iI')
 
 
 class Writer:
@@ -87,6 +88,7 @@ class ViewEncoder(ViewBuilder):
                             for ns, idx, pairs, c in self._groups]
         self._marker_parts = {}   # (spec, frame id, offset % 8) -> (head, tail) bytes
         self._names_cdr = {}      # frame id -> the JointState's names after its header
+        self._templates = {}      # frame id -> the all-finite MarkerArray's template
         self._placed = model.dimension == 3 and any(b in model.shapes for b in model.bodies)
 
     def serialized(self, est, sec, nanosec, frame_id):
@@ -110,8 +112,38 @@ class ViewEncoder(ViewBuilder):
     def skeleton_cdr(self, points, sec, nanosec, frame_id):
         """The MarkerArray of `ViewBuilder.skeleton`, in CDR."""
         rows = np.vstack([np.asarray(points, float).reshape(-1, 3), self.model.fixed])
-        finite = np.isfinite(rows).all(axis=1).tolist()
-        w = Writer()
+        ok = np.isfinite(rows).all(axis=1)
+        if not self._first and ok.all():   # every point: the bytes of a template
+            return self._skeleton_template(rows, sec, nanosec, frame_id)
+        return self._skeleton_writer(rows, ok.tolist(), sec, nanosec, frame_id)
+
+    def _skeleton_template(self, rows, sec, nanosec, frame_id):
+        """
+        The MarkerArray with every point finite: its layout is the same each frame, so the
+        bytes are a copy of the first one's with the stamps and the coordinates written in.
+        """
+        made = self._templates.get(frame_id)
+        if made is None:
+            w = Writer()
+            w.marks = []
+            self._skeleton_writer(rows, [True] * len(rows), 0, 0, frame_id, w)
+            stamps = [at for kind, at, _ in w.marks if kind == 'stamp']
+            values = [(at, idx) for kind, at, idx in w.marks if kind == 'points']
+            at = np.concatenate([a + np.arange(24 * len(i)) for a, i in values])
+            made = self._templates[frame_id] = (
+                np.frombuffer(w.bytes(), np.uint8).copy(),
+                (np.array(stamps)[:, None] + np.arange(8)).ravel(), at,
+                np.concatenate([i for _, i in values]))
+        template, stamp_at, values_at, gather = made
+        out = template.copy()
+        out[stamp_at] = np.tile(np.frombuffer(_STAMP.pack(sec, nanosec), np.uint8),
+                                len(stamp_at) // 8)
+        out[values_at] = np.ascontiguousarray(rows[gather], '<f8').view(np.uint8).ravel()
+        return out.tobytes()
+
+    def _skeleton_writer(self, rows, finite, sec, nanosec, frame_id, w=None):
+        """The MarkerArray field by field (marks: where the stamps and values go)."""
+        w = Writer() if w is None else w
         first, self._first = self._first, False
         w.u32(2 * len(self._cdr_groups) + first)
         stamp = struct.pack('<iI', sec, nanosec)
@@ -122,12 +154,14 @@ class ViewEncoder(ViewBuilder):
             sphere = [i for i in idx if finite[i]]
             line = [i for a, b in pairs if finite[a] and finite[b] for i in (a, b)]
             self._marker(w, stamp, frame_id, (ns, 0, Marker.SPHERE_LIST, Marker.ADD, True,
-                                              self._sphere, colour), rows[sphere])
+                                              self._sphere, colour), rows[sphere],
+                         np.array(sphere, int))
             self._marker(w, stamp, frame_id, (ns, 1, Marker.LINE_LIST, Marker.ADD, True,
-                                              self._line, colour), rows[line])
+                                              self._line, colour), rows[line],
+                         np.array(line, int))
         return w.bytes()
 
-    def _marker(self, w, stamp, frame_id, spec, points):
+    def _marker(self, w, stamp, frame_id, spec, points, indices=None):
         """One Marker: its constant parts made once per spec, frame id and alignment."""
         w.align(4)
         key = (spec, frame_id, w.offset % 8)
@@ -140,10 +174,16 @@ class ViewEncoder(ViewBuilder):
             tail.parts = []
             _marker_tail(tail)
             parts = self._marker_parts[key] = (head.bytes()[8:], tail.bytes())
+        marks = getattr(w, 'marks', None)
+        if marks is not None:
+            marks.append(('stamp', len(ENCAPSULATION) + w.offset, None))
         w.raw(stamp)
         w.raw(parts[0])
         w.raw(_U32.pack(len(points)))
         if len(points):
+            w.align(8)
+            if marks is not None:
+                marks.append(('points', len(ENCAPSULATION) + w.offset, indices))
             w.f64(points)
         w.raw(parts[1])
 

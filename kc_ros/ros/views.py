@@ -36,6 +36,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 from visualization_msgs.msg import Marker, MarkerArray
 
+from kc_ros.core.pose_kernels import IDENTITY, quaternion, rigid_poses  # noqa: F401 (IDENTITY)
+
 
 SKELETON, POSES = 'consistent/skeleton', 'consistent/poses'
 JOINT_STATES, JOINT_ACCELERATIONS = 'consistent/joint_states', 'consistent/joint_accelerations'
@@ -48,28 +50,13 @@ PALETTE = ((0.90, 0.30, 0.25), (0.20, 0.60, 0.90), (0.30, 0.75, 0.35), (0.95, 0.
            (0.60, 0.40, 0.85), (0.15, 0.75, 0.75), (0.90, 0.45, 0.70), (0.55, 0.55, 0.20))
 GREY = (0.7, 0.7, 0.7)
 SPHERE_SCALE, LINE_SCALE = 0.04, 0.012   # sphere diameter, line width / model.length_scale
-IDENTITY = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)   # x, y, z, qx, qy, qz, qw
 
 
 def quaternion_from_matrix(R):
     """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, float)
-    trace = np.trace(R)
-    if trace > max(R[0, 0], R[1, 1], R[2, 2]):
-        w = 0.5 * np.sqrt(1.0 + trace)
-        q = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], 4 * w * w])
-        q /= 4 * w
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = np.empty(4)
-        q[i] = 0.25 * s
-        q[j] = (R[j, i] + R[i, j]) / s
-        q[k] = (R[k, i] + R[i, k]) / s
-        q[3] = (R[k, j] - R[j, k]) / s
-    q /= np.linalg.norm(q)
-    return q if q[3] >= 0 else -q
+    q = np.empty(4)
+    quaternion(np.ascontiguousarray(R, float), q)
+    return q
 
 
 def body_poses(model, points):
@@ -91,52 +78,34 @@ def body_poses(model, points):
     valid : ndarray of bool, shape (n_bodies,)
         Whether the body had at least three finite, non-collinear points.
 
-    The fit is `kc_ros.core.placement.kabsch` (least squares, no reflection), done for all
-    the bodies at once.
+    The fit is Kabsch (least squares, no reflection), for all the bodies in one compiled
+    call (`kc_ros.core.pose_kernels.rigid_poses`).
 
     """
     names, rows, shapes = _body_rows(model)
-    xyz = np.vstack([np.asarray(points, float).reshape(-1, 3), model.fixed])
-    poses = np.tile(np.array(IDENTITY), (len(names), 1))
+    poses = np.empty((len(names), 7))
     valid = np.zeros(len(names), bool)
-    H, G, C, used = [], [], [], []   # Kabsch (kc_ros.core.placement.kabsch), all bodies at once
-    for k, (idx, shape) in enumerate(zip(rows, shapes)):
-        at = xyz[idx]
-        ok = np.isfinite(at).all(axis=1)
-        if ok.sum() < 3:
-            continue
-        a, b = shape[ok], at[ok]
-        ca, cb = a.mean(axis=0), b.mean(axis=0)
-        H.append((b - cb).T @ (a - ca))
-        G.append((a - ca).T @ (a - ca))
-        C.append((ca, cb))
-        used.append(k)
-    if not used:
-        return names, poses, valid
-    spread = np.linalg.eigvalsh(np.array(G))   # ascending: the shape's principal moments
-    u, _, vt = np.linalg.svd(np.array(H))
-    d = np.sign(np.linalg.det(u @ vt))
-    d[d == 0] = 1.0
-    u[:, :, 2] *= d[:, None]
-    R = u @ vt
-    for j, k in enumerate(used):
-        if spread[j, 1] <= 1e-12 * max(spread[j, 2], 1e-300):   # collinear: a free spin
-            continue
-        ca, cb = C[j]
-        poses[k, :3], poses[k, 3:] = cb - R[j] @ ca, quaternion_from_matrix(R[j])
-        valid[k] = True
+    if names:   # [points; fixed; NaN]: the padding rows read the NaN row
+        xyz = np.vstack([np.asarray(points, float).reshape(-1, 3), model.fixed,
+                         np.full((1, 3), np.nan)])
+        rigid_poses(xyz, rows, shapes, poses, valid)
     return names, poses, valid
 
 
 def _body_rows(model):
-    """Bodies with a shape (3D), their rows into [points; fixed] and shapes (cached)."""
+    """Bodies with a shape (3D), their rows into [points; fixed; NaN] and shapes, padded."""
     cached = _BODY_ROWS.get(id(model))
     if cached is not None and cached[0] is model:
         return cached[1]
     index = {n: i for i, n in enumerate(model.point_names + model.fixed_names)}
     names = tuple(b for b in model.bodies if model.dimension == 3 and b in model.shapes)
-    rows = [np.array([index[p] for p in model.bodies[b]], int) for b in names]
-    shapes = [np.asarray(model.shapes[b], float).reshape(-1, 3) for b in names]
+    most = max((len(model.bodies[b]) for b in names), default=0)
+    pad = len(index)   # the NaN row after [points; fixed]
+    rows = np.array([[index[p] for p in model.bodies[b]] + [pad] * (most - len(model.bodies[b]))
+                     for b in names], int).reshape(len(names), most)
+    shapes = np.zeros((len(names), most, 3))
+    for k, b in enumerate(names):
+        shapes[k, :len(model.bodies[b])] = np.asarray(model.shapes[b], float).reshape(-1, 3)
     if len(_BODY_ROWS) > 16:
         _BODY_ROWS.clear()
     _BODY_ROWS[id(model)] = (model, (names, rows, shapes))
