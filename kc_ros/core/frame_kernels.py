@@ -25,10 +25,10 @@ from kc_ros.core.kcp_solve import kcp_fast
 # Why a frame is not ordinary (what `run_frames` returns; 0: the run ended).
 NOT_ORDINARY = ('', 'time', 'screen', 'all_missing', 'restart', 'warm_start', 'smoother',
                 'projection', 'not_converged', 'free_pattern', 'breakdown', 'unhealthy',
-                'track_free')
+                'track_free', 'outliers')
 # Indices of the constant arrays (`pack` in kc_ros.core.frame_path).
 F_MAX_DISTANCE, F_MAX_GAP, F_GAMMA, F_BETA, F_CUTOFF, F_DAMPING, F_LENGTH, F_ALPHA, \
-    F_DQ_TOL, F_PHI_TOL, F_EPS, F_BOUND = range(12)
+    F_DQ_TOL, F_PHI_TOL, F_EPS, F_BOUND, F_OUTLIER = range(13)
 I_DIM, I_N_PTS, I_N_MARKERS, I_MAX_IT, I_REFINE = range(5)
 # Indices of the state's scalars: times (s) and flags.
 T_LAST, T_TRACK, T_NEWEST = range(3)
@@ -244,6 +244,18 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
             conv = False
     if not conv:
         return 8
+    # FrameProjection.reweight (outliers.threshold c > 0): a frame whose every seen marker
+    # is within c of the model keeps its weights (the first pass changes nothing); a
+    # marker near c or beyond (a margin for the rounding of r) goes the Python way
+    c_out = fc[F_OUTLIER]
+    if c_out > 0:
+        for p in range(nm):
+            if seen[p]:
+                d2 = 0.0
+                for c in range(dim):
+                    d2 += (q[p * dim + c] - X[p, c]) ** 2
+                if not math.sqrt(d2) <= c_out * (1.0 - 1e-9):
+                    return 13
     zero = w <= 0.0
     free = np.zeros(n, np.bool_)
     if zero.any() and not _lookup(zero, patterns, frees, n_cached, free):

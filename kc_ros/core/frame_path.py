@@ -3,12 +3,13 @@ The compiled way of a `kc_ros.core.pipeline.Pipeline`'s ordinary frames (kcp, la
 
 An ordinary frame is one that `kc_ros.core.frame_kernels.run_frames` can take: the
 method kcp with its compiled kernel, the Newmark path (``smoother.lag_frames`` 0, no
-'auto' value left to choose), no outlier reweighting, no per-marker weights; and a frame
-of a stream already going (not its first, no restart after a gap), all of whose markers
-are plausible, whose warm start is the last output (not replaced, no point left
-undetermined by the last frame), whose projection converges at once (no
-``_kcp_determined`` fallback), with a pattern of unmeasured coordinates already met (its
-undetermined coordinates cached) and a healthy state after it. Every other frame goes the
+'auto' value left to choose), no per-marker weights; and a frame of a stream already
+going (not its first, no restart after a gap), all of whose markers are plausible, whose
+warm start is the last output (not replaced, no point left undetermined by the last
+frame), whose projection converges at once (no ``_kcp_determined`` fallback), with every
+seen marker within ``outliers.threshold`` of the model where one is set (nothing to
+reweight), with a pattern of unmeasured coordinates already met (its undetermined
+coordinates cached) and a healthy state after it. Every other frame goes the
 Python way (`Pipeline.push`), on the same state: the state arrays are those of the
 pipeline's objects (`NewmarkSmoother`, `Track`, `FrameBuilder`, `NewmarkPath`), which the
 kernel updates in place, and the kernel tells a frame that is not ordinary before changing
@@ -97,13 +98,14 @@ class FramePath:
         self.n = model.n_coords
         self.shape = (self.n, model.n_points)
         self.n_angles = model.n_angles
-        fc = np.zeros(12)
+        fc = np.zeros(13)
         fc[fk.F_MAX_DISTANCE] = frames.max_distance
         fc[fk.F_MAX_GAP] = frames.max_gap
         fc[fk.F_LENGTH] = model.length_scale
         fc[fk.F_ALPHA], fc[fk.F_DQ_TOL], fc[fk.F_PHI_TOL] = proj.alpha, proj.dq_tol, \
             proj.phi_tol
         fc[fk.F_EPS], fc[fk.F_BOUND] = _EPS_WEIGHT, ABSOLUTE_BOUND
+        fc[fk.F_OUTLIER] = pipe._projection.threshold   # 0: off
         self.fc = fc
         self.ic = np.array([dim, model.n_points, model.n_markers, proj.max_iterations,
                             proj.refinements], np.int64)
@@ -133,7 +135,6 @@ class FramePath:
         proj = pipe.projector
         if proj is not None and proj.method == 'kcp' and proj.compiled \
                 and isinstance(pipe._estimator, NewmarkPath) \
-                and not pipe._projection.threshold > 0 \
                 and getattr(pipe, 'labeller', None) is None:
             path = cls(pipe)
         pipe.__dict__['_frame_path'] = path

@@ -112,6 +112,14 @@ def test_fourbar_batch_with_faults_is_push_frame_by_frame(fourbar):
     assert declined['time'] and declined['restart'] and declined['all_missing']
 
 
+def test_fourbar_with_outlier_reweighting_is_push_frame_by_frame(fourbar):
+    """outliers.threshold: frames with every marker within it compiled, the rest Python."""
+    model, t, m = fourbar
+    t, m = faulty(t, m)   # its 3 m spike is reweighted (the Python way)
+    pipe = check_batch(model, load_params(None, {'outliers.threshold': 0.5}), t, m, 0.5)
+    assert FramePath.of(pipe).declined['outliers'] >= 1
+
+
 def test_fourbar_run_and_step_are_the_python_loop(fourbar):
     """run (compiled) == run with unit weights (the Python loop); step == push."""
     model, t, m = fourbar
@@ -155,6 +163,11 @@ def test_a_measured_walk_with_occlusions_is_push_frame_by_frame():
     t, m = trial.t[window], trial.markers[window]
     assert not np.isfinite(m).all()
     check_batch(model, params, t, m, 0.3)
+    # with the trial's own outlier threshold (15 mm), and a 10 cm spike
+    m = m.copy()
+    m[150, 5] += 0.1
+    pipe = check_batch(model, load_params(config_path('walking5_node.yaml')), t, m, 0.3)
+    assert FramePath.of(pipe).declined['outliers'] >= 1
 
 
 def stream_case(fourbar, batch):
