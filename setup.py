@@ -25,6 +25,7 @@ setup(
         'pyyaml>=6.0',
         'mcap>=1.1',
         'numba>=0.59',
+        'threadpoolctl>=3.1',
         'matplotlib>=3.7',
         'ros-jazzy-rclpy[fastrtps]',
         'ros-jazzy-common-interfaces',

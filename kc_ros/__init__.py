@@ -12,7 +12,11 @@ import os
 
 # The matrices of a frame are small: a multi-threaded BLAS only adds overhead, and on a
 # shared machine its threads stall (measured: 80 ms instead of 2.6 ms for one least-squares
-# solve of the 40-marker model). Effective only if numpy is not imported yet.
+# solve of the 40-marker model). And a threaded BLAS sums in another order: the EKF on the
+# c3d walk restarted 3 times with one thread and 2 with two, its outputs micrometres apart.
+# The environment variables act only if numpy is not imported yet; threadpoolctl, below,
+# sets the BLAS libraries that numpy and scipy (numba's LAPACK) loaded to one thread
+# whatever came first.
 for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
     os.environ.setdefault(_var, '1')
 
@@ -20,6 +24,15 @@ from kc_ros.core.errors import BagError, FrameError, KcError, ModelError, ParamE
 from kc_ros.core.model import calibrate, load_model, Model  # noqa: E402
 from kc_ros.core.params import config_path, load_params, Params  # noqa: E402
 from kc_ros.core.pipeline import Estimate, Pipeline, Trajectory  # noqa: E402
+
+
+def _one_blas_thread():
+    import scipy.linalg  # noqa: F401 (its BLAS loaded, so that the limit reaches it)
+    import threadpoolctl
+    threadpoolctl.threadpool_limits(limits=1, user_api='blas')
+
+
+_one_blas_thread()
 
 __all__ = ['BagError', 'calibrate', 'config_path', 'Estimate', 'FrameError', 'KcError',
            'load_model', 'load_params', 'Model', 'ModelError', 'Params', 'ParamError',

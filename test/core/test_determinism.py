@@ -191,5 +191,21 @@ def test_results_do_not_depend_on_threads_or_compiled_kernels(tmp_path):
                                            err_msg=f'{name}: {key}')
 
 
+def test_the_blas_runs_one_thread_whatever_was_imported_first():
+    """numpy (and scipy) imported before kc_ros, with 2 threads asked: kc_ros sets 1."""
+    code = ('import numpy, scipy.linalg, threadpoolctl\n'
+            'before = [i["num_threads"] for i in threadpoolctl.threadpool_info()]\n'
+            'import kc_ros\n'
+            'after = [i["num_threads"] for i in threadpoolctl.threadpool_info()\n'
+            '         if i["user_api"] == "blas"]\n'
+            'print(max(before), len(after), max(after))\n')
+    done = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120, env=dict(
+                              os.environ, OPENBLAS_NUM_THREADS='2', OMP_NUM_THREADS='2'))
+    assert done.returncode == 0, done.stderr[-2000:]
+    before, libraries, after = map(int, done.stdout.split())
+    assert before == 2 and libraries >= 1 and after == 1
+
+
 if __name__ == '__main__':
     _job(sys.argv[1])
