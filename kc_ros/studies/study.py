@@ -20,7 +20,7 @@ from kc_ros.core.metrics import eta
 from kc_ros.core.model import load_model, raw_coordinates
 from kc_ros.core.params import config_path, load_params
 from kc_ros.core.pipeline import Pipeline
-from kc_ros.core.projector import Projector
+from kc_ros.core.kc_projector import make_projector
 from kc_ros.core.smoother import WARMUP
 from kc_ros.studies.benchmark import central_differences, COORDINATE_NAMES, make_fourbar_trial
 
@@ -29,8 +29,8 @@ STUDY_PATTERNS = ('gaussian', 'sinusoidal', 'nonstationary')
 
 def project_trial(model, method, Q, QD, QDD, params):
     """Project every frame of given raw coordinates and derivatives, each from its raw values."""
-    proj = Projector(model, method, params['projection.penalty'],
-                     params['projection.tolerance'], params['projection.max_iterations'])
+    proj = make_projector(model, method, params['projection.penalty'],
+                          params['projection.tolerance'], params['projection.max_iterations'])
     out = np.empty((3,) + Q.shape)
     w = model.weights
     for k in range(len(Q)):
