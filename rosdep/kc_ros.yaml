@@ -28,3 +28,16 @@ python3-ezc3d-pip:
   ubuntu:
     pip:
       packages: [ezc3d]
+python3-threadpoolctl-pip:
+  debian:
+    pip:
+      packages: [threadpoolctl]
+  fedora:
+    pip:
+      packages: [threadpoolctl]
+  osx:
+    pip:
+      packages: [threadpoolctl]
+  ubuntu:
+    pip:
+      packages: [threadpoolctl]
