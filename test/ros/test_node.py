@@ -55,26 +55,29 @@ CLOUD_FIELDS = {'consistent/markers': 'points', 'consistent/velocities': 'point_
 _STAMPS = itertools.count(1_700_000_000 * 10**9, 10**9)   # stream start times, 1 s apart
 
 
-def _domain_block(size=16):
+def _domain_block(size=25):
     """
-    Reserve a block of ROS_DOMAIN_IDs in 100-195 for this session.
+    Reserve a block of ROS_DOMAIN_IDs in 100-199 for this session (ids in turn within it).
 
     An exclusive lock file per block, held until the process exits, keeps two sessions on
-    this machine (another pytest run) out of each other's domains.
+    this machine (another pytest run, another xdist worker) out of each other's domains;
+    the ids cycle within the block, so that a session with many node processes does not
+    run into the next block.
 
     """
     folder = Path(tempfile.gettempdir()) / 'kc_ros_test_domains'
     folder.mkdir(exist_ok=True)
-    for block in range(96 // size):
-        lock = open(folder / f'{block}.lock', 'w')
+    for block in range(100 // size):
+        lock = open(folder / f'{size}_{block}.lock', 'w')
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             lock.close()
             continue
         _LOCKS.append(lock)
-        return itertools.count(100 + block * size)
-    return itertools.count(100 + (os.getpid() % (96 // size)) * size)
+        return itertools.cycle(range(100 + block * size, 100 + (block + 1) * size))
+    block = os.getpid() % (100 // size)
+    return itertools.cycle(range(100 + block * size, 100 + (block + 1) * size))
 
 
 _LOCKS = []

@@ -2,7 +2,7 @@
 Tests of kc_bag replay's /clock, window, loops, remaps, ROS arguments and subscriber wait.
 
 Over a real DDS graph with localhost discovery, each test in a ROS_DOMAIN_ID of its own:
-70-99, 10 per test session (the launch tests use 40-69, the node tests 100-195,
+70-99, 10 per test session (the launch tests use 40-69, the node tests 100-199,
 test_live 200-229, the allow-list test 230-232). The receiving side is a `Listener`, a
 node whose rclpy context is initialised with ``args=[]``: it never reads ``sys.argv``,
 so what it sees is what the replay published. Every wait has a deadline.
