@@ -104,11 +104,12 @@ def test_walkthrough(tmp_path):
         status, text = finish(hz, 0.0)   # Ctrl-C after ~4 s of the replay
         rates = [float(r) for r in re.findall(r'^average rate: ([0-9.]+)$', text, re.M)]
         assert rates and min(rates) > 10.0, text
-        status, text = finish(echo, 10.0)   # under sim time the timer needs /clock
+        status, text = finish(echo, 10.0)   # STALE before the replay, or during it
         assert status == 0, f'no /diagnostics message (status {status}): {text!r}'
         assert re.search(r'^[\s-]*level: .+$', text, re.M), text
         assert re.search(r'^[\s-]*name: .*kc_node.*$', text, re.M), text
-        # the node's clock is the bag's: 0 s to 2.5 s, not the wall clock
+        # the node's clock is the bag's (0 before its /clock, then 0 s to 2.5 s), not the
+        # wall clock
         sec = int(re.search(r'stamp:\s+sec: (\d+)', text).group(1))
         assert 0 <= sec <= 3, text
         assert finish(param, 10.0) == (0, 'Set parameter successful\n')
