@@ -29,7 +29,7 @@ NOT_ORDINARY = ('', 'time', 'screen', 'all_missing', 'restart', 'warm_start', 's
 # Indices of the constant arrays (`pack` in kc_ros.core.frame_path).
 F_MAX_DISTANCE, F_MAX_GAP, F_GAMMA, F_BETA, F_CUTOFF, F_DAMPING, F_LENGTH, F_ALPHA, \
     F_DQ_TOL, F_PHI_TOL, F_EPS, F_BOUND, F_OUTLIER = range(13)
-I_DIM, I_N_PTS, I_N_MARKERS, I_MAX_IT, I_REFINE = range(5)
+I_DIM, I_N_PTS, I_N_MARKERS, I_MAX_IT, I_REFINE, I_OUT_IT = range(6)
 # Indices of the state's scalars: times (s) and flags.
 T_LAST, T_TRACK, T_NEWEST = range(3)
 G_DOUBTFUL, G_TRACK_FREE = range(2)
@@ -115,6 +115,32 @@ def _screen(X, dim, nm, ref, fixed, reach, max_distance, bound, seen):
                     votes += 1
         if 2 * votes > valid:
             return False
+    return True
+
+
+@njit(cache=True)
+def _outlier_factors(q, X, seen, c, dim, out):
+    """
+    `kc_ros.core.estimators.projection.outlier_factors` of the markers' distances from
+    the consistent points, into out; False where a distance is within 1e-9 (relative) of
+    c or 3 c, where rounding could decide the weight (the frame then goes the Python way).
+    """
+    for p in range(out.size):
+        if not seen[p]:
+            out[p] = 1.0
+            continue
+        d2 = 0.0
+        for k in range(dim):
+            d2 += (q[p * dim + k] - X[p, k]) ** 2
+        r = math.sqrt(d2)
+        if abs(r - c) <= 1e-9 * c or abs(r - 3.0 * c) <= 3e-9 * c:
+            return False
+        if r > 3.0 * c:
+            out[p] = 0.0
+        elif r > c:
+            out[p] = (c / r) ** 2
+        else:
+            out[p] = 1.0
     return True
 
 
@@ -244,18 +270,45 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
             conv = False
     if not conv:
         return 8
-    # FrameProjection.reweight (outliers.threshold c > 0): a frame whose every seen marker
-    # is within c of the model keeps its weights (the first pass changes nothing); a
-    # marker near c or beyond (a margin for the rounding of r) goes the Python way
+    # FrameProjection.reweight (outliers.threshold c > 0)
     c_out = fc[F_OUTLIER]
+    down = np.ones(nm)
     if c_out > 0:
-        for p in range(nm):
-            if seen[p]:
-                d2 = 0.0
+        w_out = w.copy()
+        for _ in range(ic[I_OUT_IT]):
+            new = np.empty(nm)
+            if not _outlier_factors(q, X, seen, c_out, dim, new):
+                return 13          # a distance at a decision of the weights: Python's way
+            same = True
+            for p in range(nm):
+                if not abs(new[p] - down[p]) <= 1e-6 + 1e-3 * abs(down[p]):
+                    same = False
+            if same:
+                break
+            down[:] = new
+            for p in range(nm):
                 for c in range(dim):
-                    d2 += (q[p * dim + c] - X[p, c]) ** 2
-                if not math.sqrt(d2) <= c_out * (1.0 - 1e-9):
-                    return 13
+                    w_out[p * dim + c] = w[p * dim + c] * down[p]
+            q_prev = q.copy()
+            try:
+                ok, res, vres, ares, it, conv = kcp_fast(
+                    q_in, v, a, w_out, q_prev, fc[F_ALPHA], fc[F_DQ_TOL], fc[F_PHI_TOL],
+                    ic[I_MAX_IT], ic[I_REFINE], fc[F_EPS], dim, n_pts, pairs, L2, angp,
+                    const, rowptr, cols, ws, q, qd, qdd)
+            except Exception:
+                return 7
+            if not ok:
+                return 7
+            for i in range(n):
+                if not math.isfinite(q[i]):
+                    conv = False
+            if not conv:
+                return 8
+        w = w_out
+        for p in range(nm):    # a marker down-weighted is not measured for the smoother
+            if down[p] < 1.0:
+                for c in range(dim):
+                    measured[p * dim + c] = False
     zero = w <= 0.0
     free = np.zeros(n, np.bool_)
     if zero.any() and not _lookup(zero, patterns, frees, n_cached, free):
@@ -306,7 +359,8 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
         fp = False
         for c in range(dim):
             fp |= free[p * dim + c]
-        out_status[p] = 3 if fp else ((0 if seen[p] else 1) if p < nm else 2)
+        out_status[p] = 3 if fp else (((4 if seen[p] and down[p] < 1.0 else 0) if seen[p]
+                                       else 1) if p < nm else 2)
         for c in range(3):
             if fp:
                 out_p[p, c] = out_pv[p, c] = out_pa[p, c] = np.nan

@@ -6,9 +6,9 @@ method kcp with its compiled kernel, the Newmark path (``smoother.lag_frames`` 0
 'auto' value left to choose), no per-marker weights; and a frame of a stream already
 going (not its first, no restart after a gap), all of whose markers are plausible, whose
 warm start is the last output (not replaced, no point left undetermined by the last
-frame), whose projection converges at once (no ``_kcp_determined`` fallback), with every
-seen marker within ``outliers.threshold`` of the model where one is set (nothing to
-reweight), with a pattern of unmeasured coordinates already met (its undetermined
+frame), whose projection converges at once (no ``_kcp_determined`` fallback) and after
+each reweighting pass of ``outliers.threshold`` (no marker distance at one of its
+decisions), with a pattern of unmeasured coordinates already met (its undetermined
 coordinates cached) and a healthy state after it. Every other frame goes the
 Python way (`Pipeline.push`), on the same state: the state arrays are those of the
 pipeline's objects (`NewmarkSmoother`, `Track`, `FrameBuilder`, `NewmarkPath`), which the
@@ -108,7 +108,7 @@ class FramePath:
         fc[fk.F_OUTLIER] = pipe._projection.threshold   # 0: off
         self.fc = fc
         self.ic = np.array([dim, model.n_points, model.n_markers, proj.max_iterations,
-                            proj.refinements], np.int64)
+                            proj.refinements, pipe._projection.iterations], np.int64)
         _, _, pairs, L2, angp, const = proj.kernel_args
         pattern = jacobian_pattern(self.n, dim, model.n_points, pairs, angp)
         self.consts = (np.ascontiguousarray(model.weights, float),

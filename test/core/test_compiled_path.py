@@ -113,11 +113,36 @@ def test_fourbar_batch_with_faults_is_push_frame_by_frame(fourbar):
 
 
 def test_fourbar_with_outlier_reweighting_is_push_frame_by_frame(fourbar):
-    """outliers.threshold: frames with every marker within it compiled, the rest Python."""
+    """outliers.threshold: reweighted frames go the compiled way too, with the same numbers."""
+    from kc_ros.core.estimates import DOWNWEIGHTED
     model, t, m = fourbar
-    t, m = faulty(t, m)   # its 3 m spike is reweighted (the Python way)
-    pipe = check_batch(model, load_params(None, {'outliers.threshold': 0.5}), t, m, 0.5)
-    assert FramePath.of(pipe).declined['outliers'] >= 1
+    params = load_params(None, {'outliers.threshold': 0.5})
+    t2, m2 = faulty(t, m)   # its 3 m spike: rejected (weight 0)
+    check_batch(model, params, t2, m2, 0.5)
+    m = m.copy()
+    m[50:150, 0, 0] += 0.8   # 100 frames with a marker 0.8 m off: down-weighted, not rejected
+    pipe = check_batch(model, params, t, m, 0.9)   # so those frames were compiled
+    out = pipe.run(t, m)
+    # the crank follows the marker part of the way: down-weighted on 63 of the 100 here
+    assert (out.point_status[50:150, 0] == DOWNWEIGHTED).mean() > 0.4
+
+
+def test_the_compiled_outlier_factors_and_their_margin():
+    """The kernel's factors are outlier_factors'; a distance on c or 3 c is left to Python."""
+    from kc_ros.core.estimators.projection import outlier_factors
+    from kc_ros.core.frame_kernels import _outlier_factors
+    c = 0.5
+    X = np.array([[0.2, 0.0], [1.0, 0.0], [2.0, 0.0], [9.0, 9.0], [0.3, 0.1]])
+    q = np.zeros(2 * len(X))
+    seen = np.array([True, True, True, False, True])
+    out = np.empty(len(X))
+    assert _outlier_factors(q, X, seen, c, 2, out)
+    r = np.linalg.norm(X, axis=1)
+    np.testing.assert_array_equal(out, outlier_factors(r, c, seen))
+    assert out.tolist() == [1.0, 0.25, 0.0, 1.0, 1.0]
+    for at in (c, 3 * c, c * (1 + 1e-10)):   # on a decision, or within the margin
+        assert not _outlier_factors(q, np.array([[at, 0.0]]), np.array([True]), c, 2,
+                                    np.empty(1))
 
 
 def test_fourbar_run_and_step_are_the_python_loop(fourbar):
@@ -166,8 +191,7 @@ def test_a_measured_walk_with_occlusions_is_push_frame_by_frame():
     # with the trial's own outlier threshold (15 mm), and a 10 cm spike
     m = m.copy()
     m[150, 5] += 0.1
-    pipe = check_batch(model, load_params(config_path('walking5_node.yaml')), t, m, 0.3)
-    assert FramePath.of(pipe).declined['outliers'] >= 1
+    check_batch(model, load_params(config_path('walking5_node.yaml')), t, m, 0.3)
 
 
 def stream_case(fourbar, batch):
