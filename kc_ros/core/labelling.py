@@ -14,7 +14,8 @@ Labelling of marker frames: which point of a frame is which marker of the model.
   (`scipy.optimize.linear_sum_assignment` on the squared distances in units of the
   prediction's spread, gated at ``labelling.gate`` spreads: each marker has a column of its
   own for "no point" at the gate's cost), then checked against the model's distances
-  within each body (a marker out of 30 % of its distances loses its point). Markers
+  within each body (a marker out of 30 % of its distances loses its point, unless the
+  assignment placed it unambiguously: `kc_ros.core.labelling_place`). Markers
   without a point are looked for among the points left by the distances to the markers
   placed (`kc_ros.core.shape_match`); markers without a usable prediction (the stream's
   start, an occlusion longer than ``labelling.reacquire_frames``, a prediction most points
@@ -33,6 +34,7 @@ from scipy.optimize import linear_sum_assignment
 
 from kc_ros.core.errors import FrameError, ParamError
 from kc_ros.core.frames import check_frame, time_step
+from kc_ros.core.labelling_place import CloudPlacement
 from kc_ros.core.shape_match import FRAME_BUDGET, MarkerDistances
 
 MODES = ('off', 'repair', 'full')
@@ -42,17 +44,12 @@ MAX_POINTS_PER_MARKER = 10
 MAX_EXTRA_POINTS = 100
 # Weight of the newest residual in the running mean square of a marker's prediction error.
 SPREAD_MEMORY = 0.1
-# A marker whose rigid distances fail (this share or more; worst first, so that a ghost
-# goes before the markers it puts out of their distances) loses its point.
-RIGID_SHARE = 0.3
 # Fewer than this share of the predicted markers kept: the prediction is unusable.
 USABLE_SHARE = 0.5
-# Markers found by distances may lie this many gates from their prediction.
-LOOSE_GATES = 3.0
 _BIG = 1.0e12
 
 
-class Labeller:
+class Labeller(CloudPlacement):
     """
     The labels of one stream's frames (``input.labelling`` repair or full).
 
@@ -296,7 +293,7 @@ class Labeller:
         P, sigma, usable = self.predict(t, track)
         labels = self._assign(pts, P, sigma, usable)
         first = labels.copy()
-        self._rigid(labels, pts, P, sigma)
+        self._rigid(labels, pts, P, sigma, self._unambiguous(labels, pts, t))
         kept = (labels >= 0).sum()
         if usable.sum() >= 3 and kept < USABLE_SHARE * min(usable.sum(), len(pts)):
             labels[:] = -1          # the prediction is unusable: start from the distances
@@ -336,112 +333,3 @@ class Labeller:
         hit = c < k
         labels[idx[r[hit]]] = cols[c[hit]]
         return labels
-
-    def _rigid(self, labels, pts, P, sigma):
-        """Take the point from markers out of their distances (`RIGID_SHARE`, worst first)."""
-        where = np.full((self.model.n_markers, self.dim), np.nan)
-        on = labels >= 0
-        where[on] = pts[labels[on]]
-        with np.errstate(invalid='ignore'):
-            d2 = np.where(np.isfinite(P).all(axis=1),
-                          ((where - P) ** 2).sum(axis=1) / sigma ** 2, _BIG)
-        while True:
-            bad, checked = self.graph.violation_counts(where)
-            share = np.where(bad > 0, bad / np.maximum(checked, 1), 0.0)
-            if not (share >= RIGID_SHARE).any():
-                return
-            # the worst share, then the farthest from its prediction
-            worst = np.lexsort((d2, share))[-1]
-            labels[worst] = -1
-            where[worst] = np.nan
-
-    def _extend(self, labels, pts, P, sigma, usable):
-        """Markers without a point: found among the points left by the model's distances."""
-        g, n = self.graph, self.model.n_markers
-        free = np.ones(len(pts), bool)
-        free[labels[labels >= 0]] = False
-        if not free.any():
-            return
-        where = np.full((n, self.dim), np.nan)
-        where[labels >= 0] = pts[labels[labels >= 0]]
-        todo = [c for c in range(len(g.components))
-                if (labels[g.components[c]] < 0).any()]
-        if not todo:
-            return
-        self._rebuilt = False
-        d = np.linalg.norm(pts[None, :, :] - np.nan_to_num(P)[:, None, :], axis=2)
-        loose = LOOSE_GATES * self.gate * sigma * np.sqrt(self.dim)
-        allowed = ~usable[:, None] | (d <= loose[:, None])
-        order_by = np.where(usable[:, None], d / sigma[:, None], 0.0)
-        self._place(todo, labels, pts, free, where, allowed, order_by, rebuild=True)
-
-    def _place(self, todo, labels, pts, free, where, allowed, order_by, rebuild):
-        """
-        Search the components ``todo`` (placed markers, then points shared with bodies
-        placed, then size first; again after each that places markers).
-
-        With ``rebuild``: a component that no placement fits only because bodies placed
-        put their shared points elsewhere (and that its distances alone place, as a rigid
-        body) is placed, and the bodies joined to it by shared points are searched again
-        around it; kept if that labels more markers (a start from a body alike, or a
-        mirror image, is undone when a body that tells them apart is seen).
-        """
-        g = self.graph
-        joints = g.joints(where)
-        retry = []
-
-        def key(c):
-            shared = sum(bool(joints.get(int(j))) for body in g.shapes[c] for j in body[2])
-            return ((labels[g.components[c]] >= 0).sum(), shared, len(g.components[c]))
-
-        while todo and free.any():
-            c = max(todo, key=key)
-            todo.remove(c)
-            found = g.search(c, pts, free, where, allowed, order_by, joints)
-            if not found and rebuild and (labels[g.components[c]] < 0).all():
-                if self._rebuild(c, labels, pts, free, where, allowed, order_by):
-                    joints = g.joints(where)
-                    todo += retry
-                    retry = []
-                    continue
-            for i, u in found.items():
-                labels[i] = u
-                free[u] = False
-                where[i] = pts[u]
-            if found:
-                joints = g.joints(where)
-                todo += retry      # they may share points with this one
-                retry = []
-            else:
-                retry.append(c)
-
-    def _rebuild(self, c, labels, pts, free, where, allowed, order_by):
-        """Place c by its distances alone, its joined bodies around it (see `_place`)."""
-        g = self.graph
-        if self._rebuilt:
-            return {}
-        self._rebuilt = True     # once a frame
-        alone = g.search(c, pts, free, where, allowed, order_by, None)
-        group = g.joined(c)
-        if len(alone) <= self.dim or not group:
-            return {}
-        markers = np.concatenate([g.components[k] for k in group])
-        before = int((labels[markers] >= 0).sum())
-        if not before:
-            return {}
-        saved = labels.copy(), free.copy(), where.copy()
-        free[labels[markers][labels[markers] >= 0]] = True
-        labels[markers] = -1
-        where[markers] = np.nan
-        for i, u in alone.items():
-            labels[i] = u
-            free[u] = False
-            where[i] = pts[u]
-        allowed, order_by = allowed.copy(), order_by.copy()
-        allowed[markers], order_by[markers] = True, 0.0   # their predictions are in doubt
-        self._place(list(group), labels, pts, free, where, allowed, order_by, rebuild=False)
-        if int((labels[markers] >= 0).sum()) + len(alone) <= before:
-            labels[:], free[:], where[:] = saved
-            return {}
-        self.relabelled += int((labels[markers] != saved[0][markers]).sum())
-        return alone

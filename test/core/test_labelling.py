@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 GAIT = ROOT.parent / 'shared' / 'data' / 'opensim_gait2392_subject01_walk1.trc'
 needs_gait = pytest.mark.skipif(not GAIT.is_file(), reason=f'the measured trial {GAIT} is '
                                 'absent')
+C3D = ROOT.parent / 'shared' / 'data' / 'c3dorg_Sample01_Eb015pr.c3d'
 # 1 mm noise: distances hold to 5 mm (the chain's bodies have rings of markers alike).
 CHAIN_PARAMS = {'smoother.cutoff_hz': 6.0, 'outliers.threshold': 0.015,
                 'labelling.distance_tolerance': 0.005}
@@ -212,6 +213,80 @@ def test_repair_leaves_a_clean_trial_bit_for_bit(chain):
     for name in ('q', 'qd', 'qdd', 'points', 'residual', 'iterations'):
         assert np.array_equal(getattr(off, name), getattr(rep, name), equal_nan=True), name
     assert on.labeller.relabelled == 0
+
+
+def drifting(markers, model, body, start, rate):
+    """A marker of ``body`` carried off it from frame ``start`` at ``rate`` m per frame."""
+    i = body_markers(model, body)[0]
+    others = [j for j in body_markers(model, body) if j != i]
+    out = markers.copy()
+    for k in range(start, len(out)):
+        away = markers[k, i] - markers[k, others].mean(axis=0)
+        out[k, i] += rate * (k - start) * away / np.linalg.norm(away)
+    return out, i
+
+
+def test_a_marker_drifting_off_its_body_keeps_its_label(chain):
+    """
+    A marker carried off its body by 1 mm a frame (30 mm at the end, 6 distance
+    tolerances: as a marker the capture mistracks) stays that marker: it is the only point
+    on its own path, the body's other markers hold without it, and they keep theirs.
+    """
+    model, params, t, markers = chain
+    moved, i = drifting(markers, model, 'body2', 30, 0.001)
+    cl, truth = clouds(moved, np.random.default_rng(6))
+    _, labels, _ = push_all(model, params, t, cl, 'full')
+    share, frames = right_share(labels, truth)
+    assert frames[10:].all(), np.flatnonzero(~frames)
+    rows = [int(np.flatnonzero(truth[k] == i)[0]) for k in range(len(t))]
+    assert all(labels[k][i] == rows[k] for k in range(40, len(t)))   # beyond 10 mm
+
+
+def test_a_ghost_on_a_drifting_markers_path_is_not_taken(chain):
+    """
+    A ghost next to a marker that drifts off its body (4 mm farther off, on its path): the
+    marker is no longer alone there and its distances decide; the ghost is never taken,
+    nor given to another marker.
+    """
+    model, params, t, markers = chain
+    moved, i = drifting(markers, model, 'body2', 30, 0.001)
+    cl, truth = clouds(moved, np.random.default_rng(7))
+    others = [j for j in body_markers(model, 'body2') if j != i]
+    for k in range(35, len(t), 4):
+        away = markers[k, i] - markers[k, others].mean(axis=0)
+        ghost = moved[k, i] + 0.004 * away / np.linalg.norm(away)
+        cl[k] = np.vstack([cl[k], ghost])
+        truth[k] = np.append(truth[k], -1)
+    _, labels, _ = push_all(model, params, t, cl, 'full')
+    for k in range(35, len(t), 4):
+        assert len(cl[k]) - 1 not in labels[k], k
+
+
+@pytest.mark.skipif(not C3D.is_file(), reason=f'the measured trial {C3D} is absent')
+def test_a_start_with_ghosts_among_bodies_alike_labels_the_model():
+    """
+    The c3d.org sample's leg clusters are alike: with a marker of the right thigh
+    occluded, its three others fit the shank's points. From no labelled frame, with ghosts,
+    the first search of a body may take another's points; it is searched again off them:
+    from the first frame every marker the model's distances hold is labelled right, none
+    wrong (the left foot's distances are 26 mm off in the recording, and a foot of two
+    markers seen is not placed: at most those two left).
+    """
+    from kc_ros.io.mocap_files import read_mocap
+    model = load_model(config_path('c3d_sample01_clusters_calibrated.yaml'))
+    params = load_params(config_path('c3d_sample01_node.yaml'))
+    trial = read_mocap(C3D).select(model.marker_names)
+    markers = np.asarray(trial.markers, float)[:10]
+    markers[:, model.marker_names.index('RTH2')] = np.nan
+    t = np.arange(len(markers)) / trial.rate_hz
+    cl, truth = clouds(markers, np.random.default_rng(8))
+    _, labels, _ = push_all(model, params, t, cl, 'full')
+    for k in range(len(t)):
+        got = np.full(len(truth[k]), -1)
+        got[labels[k][labels[k] >= 0]] = np.flatnonzero(labels[k] >= 0)
+        who = truth[k]
+        assert not ((got >= 0) & (got != who)).any(), k          # nothing labelled wrong
+        assert ((who >= 0) & (got != who)).sum() <= 2, k          # at most the foot missed
 
 
 # -- measured gait -----------------------------------------------------------------------------

@@ -1,0 +1,232 @@
+"""
+The markers of a cloud checked and placed by the model's distances (`Labeller`, ``full``).
+
+After the gated assignment on the predictions (`kc_ros.core.labelling`):
+
+* the rigid check: a marker out of `RIGID_SHARE` of its distances loses its point, worst
+  first. A marker placed unambiguously keeps it: assigned a point on its own path (its
+  position of the frame before moved on at its velocity, to within `PATH_TOLERANCES`
+  distance tolerances), the only point there, near no other marker's path. Such a marker
+  drifting off its body (skin, a marker mistracked by the capture) is still that marker;
+  the estimator's outlier reweighting deals with it. It is left out of its body's
+  checks, so that its neighbours keep theirs, if its body has more markers than a rigid
+  body's worth and two of its others at least (in 3D) then hold their distances (labels
+  exchanged within a body fail each other; in a body of three markers, two exchanged
+  with the third occluded hold the distances the labels as given would: they lose
+  their points).
+* the search: markers without a point are looked for among the points left, by
+  component (`kc_ros.core.shape_match`). A component placed from nothing may have taken
+  a body alike (a thigh's cluster for the shank's), and a component is then left without
+  any marker placed: the search is run again with the first component placed from
+  nothing kept off the points it took (and then off those it takes next, a body alike
+  after the other; `START_RETRIES` times a frame at most, within the frame's search
+  budget), and the placement that labels most markers is kept.
+"""
+
+import numpy as np
+
+# A marker whose rigid distances fail (this share or more; worst first, so that a ghost
+# goes before the markers it puts out of their distances) loses its point.
+RIGID_SHARE = 0.3
+# Markers found by distances may lie this many gates from their prediction.
+LOOSE_GATES = 3.0
+# Times a frame's search is run again, its first component kept off the points it took.
+START_RETRIES = 4
+# A marker labelled the frame before lies this many distance tolerances from its own
+# path at most (its change of velocity from one frame to the next, a few millimetres; a
+# marker the capture mistracks jumps by up to 20 mm); a ghost lands there only by chance.
+PATH_TOLERANCES = 2.0
+_BIG = 1.0e12
+
+
+class CloudPlacement:
+    """The rigid check and the search of `kc_ros.core.labelling.Labeller` (a mixin)."""
+
+    def _unambiguous(self, labels, pts, t):
+        """
+        Markers whose assigned point is theirs beyond doubt (see the module): bool per
+        marker.
+        """
+        out = np.zeros(self.model.n_markers, bool)
+        last = self._since == 0
+        if self._last_t is None or not (last & (labels >= 0)).any():
+            return out
+        own = self._x[last] + self._v[last] * (t - self._last_t)
+        near = np.linalg.norm(pts[None, :, :] - own[:, None, :], axis=2) \
+            <= PATH_TOLERANCES * self.tol        # markers seen last x points
+        row = np.full(len(out), -1)
+        row[last] = np.arange(int(last.sum()))
+        for i in np.flatnonzero(last & (labels >= 0)):
+            u = labels[i]
+            out[i] = near[row[i], u] and near[row[i]].sum() == 1 and near[:, u].sum() == 1
+        return out
+
+    def _rigid(self, labels, pts, P, sigma, keep=None):
+        """
+        Take the point from markers out of their distances (`RIGID_SHARE`, worst first);
+        those of ``keep`` (bool per marker) keep theirs, out of the checks.
+        """
+        where = np.full((self.model.n_markers, self.dim), np.nan)
+        on = labels >= 0
+        where[on] = pts[labels[on]]
+        with np.errstate(invalid='ignore'):
+            d2 = np.where(np.isfinite(P).all(axis=1),
+                          ((where - P) ** 2).sum(axis=1) / sigma ** 2, _BIG)
+        while True:
+            bad, checked = self.graph.violation_counts(where)
+            share = np.where(bad > 0, bad / np.maximum(checked, 1), 0.0)
+            if not (share >= RIGID_SHARE).any():
+                return
+            # the worst share, then the farthest from its prediction
+            worst = np.lexsort((d2, share))[-1]
+            where[worst] = np.nan
+            if keep is not None and keep[worst] and self._holds_without(worst, where):
+                continue
+            labels[worst] = -1
+
+    def _holds_without(self, i, where):
+        """
+        Marker i's body holds without it (``where``: i not placed): a body of more
+        markers than a rigid body's worth, two others at least placed, none of them out
+        of a distance.
+        """
+        g = self.graph
+        body = g.components[g.component_of[i]]
+        bad, checked = g.violation_counts(where)
+        placed = np.isfinite(where[body]).all(axis=1)
+        return len(body) > self.dim and placed.sum() >= self.dim - 1 \
+            and not (bad[body] > 0).any()
+
+    def _extend(self, labels, pts, P, sigma, usable):
+        """Markers without a point: found among the points left by the model's distances."""
+        g, n = self.graph, self.model.n_markers
+        free = np.ones(len(pts), bool)
+        free[labels[labels >= 0]] = False
+        if not free.any():
+            return
+        where = np.full((n, self.dim), np.nan)
+        where[labels >= 0] = pts[labels[labels >= 0]]
+        todo = [c for c in range(len(g.components))
+                if (labels[g.components[c]] < 0).any()]
+        if not todo:
+            return
+        d = np.linalg.norm(pts[None, :, :] - np.nan_to_num(P)[:, None, :], axis=2)
+        loose = LOOSE_GATES * self.gate * sigma * np.sqrt(self.dim)
+        allowed = ~usable[:, None] | (d <= loose[:, None])
+        order_by = np.where(usable[:, None], d / sigma[:, None], 0.0)
+        start = labels.copy(), free.copy(), where.copy(), self.relabelled
+        self._rebuilt, self._fresh = False, []
+        self._place(list(todo), labels, pts, free, where, allowed, order_by, rebuild=True)
+        if self._fresh:
+            self._retry(todo, start, labels, pts, free, where, allowed, order_by)
+
+    def _retry(self, todo, start, labels, pts, free, where, allowed, order_by):
+        """
+        The search of `_extend` again (from ``start``), the first component placed from
+        nothing kept off the points it took (in every attempt so far: a body alike after
+        the other); the attempt that labels most is kept in ``labels``, ``free``, ``where``.
+        """
+        g = self.graph
+
+        def placed(lab):
+            return {k for k in todo if (lab[g.components[k]] >= 0).any()}
+
+        c, taken = self._fresh[0]
+        off = allowed.copy()
+        ever = placed(labels)
+        for _ in range(START_RETRIES):
+            # a body alike taken leaves a body without any marker (one whose points it took,
+            # or one joined to it that the wrong joints then keep out)
+            if not free.any() or g.budget <= 0 or placed(labels) == set(todo):
+                return
+            off[np.ix_(g.components[c], taken)] = False
+            lab, fr, wh = (a.copy() for a in start[:3])
+            relabelled, self.relabelled = self.relabelled, start[3]
+            self._rebuilt, self._fresh = False, []
+            self._place(list(todo), lab, pts, fr, wh, off, order_by, rebuild=True)
+            better = (lab >= 0).sum() > (labels >= 0).sum()
+            if better:
+                labels[:], free[:], where[:] = lab, fr, wh
+            else:
+                self.relabelled = relabelled
+            ever |= placed(lab)
+            mine = [f for f in self._fresh if f[0] == c]
+            # done: no more bodies alike, or those left unplaced no attempt placed
+            if not mine or better and not (set(todo) - placed(labels)) & ever:
+                return
+            taken = mine[0][1]
+
+    def _place(self, todo, labels, pts, free, where, allowed, order_by, rebuild):
+        """
+        Search the components ``todo`` (placed markers, then points shared with bodies
+        placed, then size first; again after each that places markers).
+
+        With ``rebuild``: a component that no placement fits only because bodies placed
+        put their shared points elsewhere (and that its distances alone place, as a rigid
+        body) is placed, and the bodies joined to it by shared points are searched again
+        around it; kept if that labels more markers (a start from a body alike, or a
+        mirror image, is undone when a body that tells them apart is seen).
+        """
+        g = self.graph
+        joints = g.joints(where)
+        retry = []
+
+        def key(c):
+            shared = sum(bool(joints.get(int(j))) for body in g.shapes[c] for j in body[2])
+            return ((labels[g.components[c]] >= 0).sum(), shared, len(g.components[c]))
+
+        while todo and free.any():
+            c = max(todo, key=key)
+            todo.remove(c)
+            found = g.search(c, pts, free, where, allowed, order_by, joints)
+            if not found and rebuild and (labels[g.components[c]] < 0).all():
+                if self._rebuild(c, labels, pts, free, where, allowed, order_by):
+                    joints = g.joints(where)
+                    todo += retry
+                    retry = []
+                    continue
+            if found and self._fresh is not None and (labels[g.components[c]] < 0).all():
+                self._fresh.append((c, list(found.values())))
+            for i, u in found.items():
+                labels[i] = u
+                free[u] = False
+                where[i] = pts[u]
+            if found:
+                joints = g.joints(where)
+                todo += retry      # they may share points with this one
+                retry = []
+            else:
+                retry.append(c)
+
+    def _rebuild(self, c, labels, pts, free, where, allowed, order_by):
+        """Place c by its distances alone, its joined bodies around it (see `_place`)."""
+        g = self.graph
+        if self._rebuilt:
+            return {}
+        self._rebuilt = True     # once a frame
+        alone = g.search(c, pts, free, where, allowed, order_by, None)
+        group = g.joined(c)
+        if len(alone) <= self.dim or not group:
+            return {}
+        markers = np.concatenate([g.components[k] for k in group])
+        before = int((labels[markers] >= 0).sum())
+        if not before:
+            return {}
+        saved = labels.copy(), free.copy(), where.copy()
+        free[labels[markers][labels[markers] >= 0]] = True
+        labels[markers] = -1
+        where[markers] = np.nan
+        for i, u in alone.items():
+            labels[i] = u
+            free[u] = False
+            where[i] = pts[u]
+        allowed, order_by = allowed.copy(), order_by.copy()
+        allowed[markers], order_by[markers] = True, 0.0   # their predictions are in doubt
+        fresh, self._fresh = self._fresh, None
+        self._place(list(group), labels, pts, free, where, allowed, order_by, rebuild=False)
+        self._fresh = fresh
+        if int((labels[markers] >= 0).sum()) + len(alone) <= before:
+            labels[:], free[:], where[:] = saved
+            return {}
+        self.relabelled += int((labels[markers] != saved[0][markers]).sum())
+        return alone
