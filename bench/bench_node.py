@@ -256,7 +256,12 @@ def run_subject(command, topic, kind, kind_name, rates, seconds, domain):
     finally:
         rx.close()
         proc.terminate()
-        proc.wait(timeout=30)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:   # a subscriber stuck in its shutdown: measured
+            print(f'  {kind_name}: did not stop within 30 s of SIGTERM; killed', flush=True)
+            proc.kill()
+            proc.wait(timeout=30)
     return rows
 
 
