@@ -119,6 +119,34 @@ def _screen(X, dim, nm, ref, fixed, reach, max_distance, bound, seen):
 
 
 @njit(cache=True)
+def _project(q_in, v, a, w, q_start, fc, ic, pairs, L2, angp, const, rowptr, cols, ws, q,
+             qd, qdd, res):
+    """
+    `Projector.project` (kcp) into q, qd, qdd and res (residuals, iterations); 0 when it
+    converged to finite values, else why not (an index of `NOT_ORDINARY`).
+    """
+    try:
+        ok, r, vr, ar, it, conv = kcp_fast(
+            q_in, v, a, w, q_start, fc[F_ALPHA], fc[F_DQ_TOL], fc[F_PHI_TOL], ic[I_MAX_IT],
+            ic[I_REFINE], fc[F_EPS], ic[I_DIM], ic[I_N_PTS], pairs, L2, angp, const,
+            rowptr, cols, ws, q, qd, qdd)
+    except Exception:
+        return 7
+    if not ok:
+        return 7
+    for i in range(q.size):
+        if not math.isfinite(q[i]):
+            return 8
+    if not conv:
+        return 8
+    res[0] = r
+    res[1] = vr
+    res[2] = ar
+    res[3] = it
+    return 0
+
+
+@njit(cache=True)
 def _outlier_factors(q, X, seen, c, dim, out):
     """
     `kc_ros.core.estimators.projection.outlier_factors` of the markers' distances from
@@ -256,20 +284,10 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
             a[i] = 0.0
     # FrameProjection.project (no outliers), Projector.project (kcp, converged)
     q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
-    try:
-        ok, res, vres, ares, it, conv = kcp_fast(
-            q_in, v, a, w, q_in, fc[F_ALPHA], fc[F_DQ_TOL], fc[F_PHI_TOL], ic[I_MAX_IT],
-            ic[I_REFINE], fc[F_EPS], dim, n_pts, pairs, L2, angp, const, rowptr, cols, ws,
-            q, qd, qdd)
-    except Exception:
-        return 7
-    if not ok:
-        return 7
-    for i in range(n):
-        if not math.isfinite(q[i]):
-            conv = False
-    if not conv:
-        return 8
+    why = _project(q_in, v, a, w, q_in, fc, ic, pairs, L2, angp, const, rowptr, cols, ws,
+                   q, qd, qdd, out_res)
+    if why:
+        return why
     # FrameProjection.reweight (outliers.threshold c > 0)
     c_out = fc[F_OUTLIER]
     down = np.ones(nm)
@@ -289,21 +307,10 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
             for p in range(nm):
                 for c in range(dim):
                     w_out[p * dim + c] = w[p * dim + c] * down[p]
-            q_prev = q.copy()
-            try:
-                ok, res, vres, ares, it, conv = kcp_fast(
-                    q_in, v, a, w_out, q_prev, fc[F_ALPHA], fc[F_DQ_TOL], fc[F_PHI_TOL],
-                    ic[I_MAX_IT], ic[I_REFINE], fc[F_EPS], dim, n_pts, pairs, L2, angp,
-                    const, rowptr, cols, ws, q, qd, qdd)
-            except Exception:
-                return 7
-            if not ok:
-                return 7
-            for i in range(n):
-                if not math.isfinite(q[i]):
-                    conv = False
-            if not conv:
-                return 8
+            why = _project(q_in, v, a, w_out, q.copy(), fc, ic, pairs, L2, angp, const,
+                           rowptr, cols, ws, q, qd, qdd, out_res)
+            if why:
+                return why
         w = w_out
         for p in range(nm):    # a marker down-weighted is not measured for the smoother
             if down[p] < 1.0:
@@ -370,10 +377,6 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
                 out_pa[p, c] = qdd[p * dim + c]
             else:
                 out_p[p, c] = out_pv[p, c] = out_pa[p, c] = 0.0
-    out_res[0] = res
-    out_res[1] = vres
-    out_res[2] = ares
-    out_res[3] = it
     return 0
 
 
