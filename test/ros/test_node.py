@@ -426,11 +426,14 @@ def test_burst_faster_than_processing(shared, trial):
                                      + d['frames_missed'] - before['frames_received']
                                      - before['frames_missed'] >= sent)
     received = after['frames_received'] - before['frames_received']
-    # `last` again (send) when its output was slow to come here: each copy the node takes
-    # after the first is dropped as stamp_order, nothing else is
+    # Dropped: `last` again (send) when its output was slow to come here, each copy the node
+    # takes after the first as stamp_order; and, when the queue discarded more than
+    # input.max_stamp_jump (1 s) of frames in a row (a slow machine), the frames after
+    # the gap as stamp_jump. Nothing else.
     again = after['frames_dropped'] - before['frames_dropped']
-    order = after.get('dropped.stamp_order', 0) - before.get('dropped.stamp_order', 0)
-    assert again == order <= sent - n - 1
+    order, jump = (after.get(f'dropped.{k}', 0) - before.get(f'dropped.{k}', 0)
+                   for k in ('stamp_order', 'stamp_jump'))
+    assert again == order + jump and order <= sent - n - 1
     # every other frame taken is published; the outputs the node publishes faster than this
     # process takes them may be overwritten in the writers' keep-last history (DDS's part)
     assert after['frames_published'] - before['frames_published'] == received - again
