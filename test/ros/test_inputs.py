@@ -177,8 +177,9 @@ def driver_stream(trial, start_ns, seed=3):
 @needs_mocap4r2
 def test_live_node_reads_mocap4r2_markers_as_the_pipeline(tmp_path):
     from rclpy.qos import QoSProfile
-    from test_node import Graph, new_domain, NodeProcess, OUTPUTS, PARAMS_FILE, stream_start
-    from kc_ros.ros.conversions import estimate_arrays_from_trajectory, stamp_to_sec
+    from test_node import Graph, new_domain, NodeProcess, PARAMS_FILE, send_and_compare
+    from test_node import stream_start
+    from kc_ros.ros.conversions import stamp_to_sec
     from kc_ros.studies.benchmark import make_fourbar_trial
     _, xy = make_fourbar_trial('gaussian')
     trial = np.concatenate([xy, np.zeros(xy.shape[:2] + (1,))], axis=2)[:80]
@@ -198,20 +199,8 @@ def test_live_node_reads_mocap4r2_markers_as_the_pipeline(tmp_path):
     try:
         graph.pub = graph.node.create_publisher(Markers, '/markers', QoSProfile(depth=100))
         graph.connect()
-        for msg in msgs:   # the node's reader is best effort: a frame again until it is out
-            if stamp_to_ns(msg.header.stamp) in expected:
-                graph.send(msg)
-            else:
-                graph.publish(msg)
-        keys = sorted(expected)
-        graph.spin_until(lambda: all(k in graph.outputs[n] for n in OUTPUTS for k in keys),
-                         20.0, 'every output of every frame')
-        assert sorted(graph.coordinates) == keys
-        for key in keys:
-            _, q, qd, qdd = estimate_arrays_from_trajectory(graph.coordinates[key][0])
+        for key in send_and_compare(graph, msgs, expected):
             est = expected[key]
-            for got, want in ((q, est.q), (qd, est.qd), (qdd, est.qdd)):
-                np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
             cloud = graph.outputs['consistent/markers'][key][0]
             assert cloud.header.frame_id == 'mocap'
             raw = np.frombuffer(bytes(cloud.data), np.uint8).reshape(-1, 32)

@@ -15,8 +15,7 @@ from std_msgs.msg import Header
 from kc_ros import load_params, Pipeline
 from kc_ros.core.errors import FrameError
 from kc_ros.core.model import save_model
-from kc_ros.ros.conversions import (cloud_from_points, estimate_arrays_from_trajectory,
-                                    stamp_from_ns, stamp_to_ns, stamp_to_sec)
+from kc_ros.ros.conversions import cloud_from_points, stamp_from_ns, stamp_to_ns, stamp_to_sec
 from kc_ros.studies.synthetic import chain_model, chain_trial
 
 pytestmark = pytest.mark.filterwarnings(
@@ -26,7 +25,8 @@ OVERRIDES = {'smoother.cutoff_hz': 6.0, 'outliers.threshold': 0.015,
 
 
 def test_node_labels_unlabelled_clouds(tmp_path):
-    from test_node import Graph, new_domain, NodeProcess, OUTPUTS, PARAMS_FILE, stream_start
+    from test_node import Graph, new_domain, NodeProcess, PARAMS_FILE, send_and_compare
+    from test_node import stream_start
     t, markers = chain_trial(duration=0.3, rate=100.0, noise=0.001, n_bodies=5, per_body=7)
     model = chain_model(5, 7)
     model_file = tmp_path / 'chain.yaml'
@@ -56,20 +56,7 @@ def test_node_labels_unlabelled_clouds(tmp_path):
     graph = Graph(domain, proc=proc)
     try:
         graph.connect()
-        for msg in msgs:   # a frame again until its output is out (best-effort reader)
-            if stamp_to_ns(msg.header.stamp) in expected:
-                graph.send(msg)
-            else:
-                graph.publish(msg)
-        keys = sorted(expected)
-        graph.spin_until(lambda: all(k in graph.outputs[n] for n in OUTPUTS for k in keys),
-                         20.0, 'every output of every frame')
-        assert sorted(graph.coordinates) == keys
-        for key in keys:
-            _, q, qd, qdd = estimate_arrays_from_trajectory(graph.coordinates[key][0])
-            est = expected[key]
-            for got, want in ((q, est.q), (qd, est.qd), (qdd, est.qdd)):
-                np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+        keys = send_and_compare(graph, msgs, expected)
         labelled = Pipeline(model, params.replace({'input.labelling': 'off'})).run(t, markers)
         late = keys[5:]
         n = model.n_markers * 3

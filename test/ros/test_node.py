@@ -300,6 +300,30 @@ def _number(text):
     return text
 
 
+def send_and_compare(graph, msgs, expected):
+    """
+    Send msgs in order: those with an `expected` estimate (stamp ns -> Estimate) until their
+    output is out (the node's reader is best effort), the others once; then wait for every
+    output of the expected ones, check that the node published those and no other, and
+    compare their generalized coordinates to the estimates (1e-9). Returns the sorted keys.
+    """
+    for msg in msgs:
+        if stamp_to_ns(msg.header.stamp) in expected:
+            graph.send(msg)
+        else:
+            graph.publish(msg)
+    keys = sorted(expected)
+    graph.spin_until(lambda: all(k in graph.outputs[n] for n in OUTPUTS for k in keys),
+                     20.0, 'every output of every frame')
+    assert sorted(graph.coordinates) == keys
+    for key in keys:
+        _, q, qd, qdd = estimate_arrays_from_trajectory(graph.coordinates[key][0])
+        est = expected[key]
+        for got, want in ((q, est.q), (qd, est.qd), (qdd, est.qdd)):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    return keys
+
+
 def check_stream(graph, frames, expected, model_path=None):
     """Every output of every frame: stamp, frame_id, and values equal to `expected`."""
     keys = [stamp_to_ns(c.header.stamp) for c in frames]
