@@ -156,25 +156,25 @@ def kc_project(q_star, qd_star, qdd_star, q_start, d, u, dq_tol, phi_tol, max_it
             converged = True
             break
     regular = _factor(J, u, Ju, M, L, regular_tol)
-    qd = np.zeros(n)
-    rhs = np.zeros(m)
-    for a in range(d.size):
-        qd[d[a]] = qd_star[d[a]]
-        for r in range(m):
-            rhs[r] -= J[r, d[a]] * qd[d[a]]
-    x = least_norm(Ju, M, L, regular, rhs)          # eq. (8)
-    for a in range(nu):
-        qd[u[a]] = x[a]
+    qd = _rates(J, Ju, M, L, regular, d, u, qd_star, np.zeros(m))
     c = np.empty(m)
     convective(q, qd, dim, n_pts, pairs, angp, const, c)
-    qdd = np.zeros(n)
-    for r in range(m):
-        rhs[r] = -c[r]
-    for a in range(d.size):
-        qdd[d[a]] = qdd_star[d[a]]
-        for r in range(m):
-            rhs[r] -= J[r, d[a]] * qdd[d[a]]
-    x = least_norm(Ju, M, L, regular, rhs)          # eq. (8)
-    for a in range(nu):
-        qdd[u[a]] = x[a]
+    qdd = _rates(J, Ju, M, L, regular, d, u, qdd_star, -c)
     return q, qd, qdd, phi, J, c, iterations, converged
+
+
+@njit(cache=True)
+def _rates(J, Ju, M, L, regular, d, u, star, rhs):
+    """
+    Rates of eq. (8): the drivers d at their measured values ``star``, the others u the
+    least-norm solution of J x = rhs - J_d star_d (``rhs`` is changed).
+    """
+    out = np.zeros(J.shape[1])
+    for a in range(d.size):
+        out[d[a]] = star[d[a]]
+        for r in range(J.shape[0]):
+            rhs[r] -= J[r, d[a]] * out[d[a]]
+    x = least_norm(Ju, M, L, regular, rhs)
+    for a in range(u.size):
+        out[u[a]] = x[a]
+    return out
