@@ -77,10 +77,12 @@ def long_bag(tmp_path_factory):
 
 
 def start_process(long_bag, out):
+    # --views: the per-message path (about 1 300 frames/s, seconds for this bag); the block
+    # path (about 20 000 frames/s) could finish the bag before the signal comes
     return subprocess.Popen(
         [sys.executable, '-m', 'kc_ros.bag', 'process', str(long_bag), str(out), '--params',
-         str(PARAMS), '--force'], env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True)
+         str(PARAMS), '--force', '--views'], env=env(), stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True)
 
 
 @pytest.mark.parametrize('name', SIGNALS)
