@@ -86,17 +86,22 @@ def test_walkthrough(tmp_path):
         echo = start(['ros2', 'topic', 'echo', '--once', '/diagnostics', '--no-daemon',
                       '--spin-time', '3'], env)
         param = start(['ros2', 'param', 'set', NODE, 'outliers.threshold', '0.05',
-                       '--no-daemon', '--spin-time', '0.5', '--timeout', '20'], env)
+                       '--no-daemon', '--spin-time', '0.5', '--timeout', '60'], env)
         procs += [hz, echo, param]
         # the side, ros2 topic hz; kc_node's /diagnostics reader: ros2 topic echo
-        assert side.spin_until(lambda: side.node.count_subscribers(OUTPUT) >= 2
-                               and side.node.count_subscribers('/diagnostics') >= 1, 20.0), \
-            'ros2 topic hz or ros2 topic echo did not subscribe within 20 s'
+        # each ros2 command is a Python start-up plus discovery: seconds on a loaded machine
+        subscribed = side.spin_until(lambda: side.node.count_subscribers(OUTPUT) >= 2
+                                     and side.node.count_subscribers('/diagnostics') >= 1, 60.0)
+        assert subscribed, (
+            f'ros2 topic hz or ros2 topic echo did not subscribe within 60 s: '
+            f'{side.node.count_subscribers(OUTPUT)} subscribers of {OUTPUT} (2 expected), '
+            f"{side.node.count_subscribers('/diagnostics')} of /diagnostics (1 expected); "
+            f'exit status of hz {hz.poll()}, of echo {echo.poll()}')
         replay = start(['kc_bag', 'replay', str(bag), '--clock', '--remap',
                         '/markers:=/s1/markers', '--wait-for-subscribers', '1'], env)
         procs.append(replay)
         t0 = time.monotonic()
-        side.spin_until(lambda: replay.poll() is not None, 20.0)
+        side.spin_until(lambda: replay.poll() is not None, 40.0)
         side.spin_until(lambda: time.monotonic() - t0 > 4.0, 4.0)   # the last outputs
         status, text = finish(replay, 5.0)
         assert status == 0, text
