@@ -174,16 +174,28 @@ def _outlier_factors(q, X, seen, c, dim, out):
 
 @njit(cache=True)
 def _lookup(zero, patterns, frees, n_cached, free):
-    """The cached free coordinates of a weight-0 pattern (`Projector._free`) into free."""
-    n = zero.size
+    """
+    The row of `frees` whose pattern (a row of `patterns`) is ``zero``, into free; False
+    where none is (the free coordinates of a weight-0 pattern, `Projector._free`, or the
+    coordinates a seen pattern places, `Track.placed`).
+    """
     for k in range(n_cached):
+        if _member(zero, patterns[k:k + 1], 1):
+            free[:] = frees[k]
+            return True
+    return False
+
+
+@njit(cache=True)
+def _member(zero, patterns, n_patterns):
+    """Whether ``zero`` is one of the first n_patterns rows of `patterns`."""
+    for k in range(n_patterns):
         same = True
-        for i in range(n):
+        for i in range(zero.size):
             if patterns[k, i] != zero[i]:
                 same = False
                 break
         if same:
-            free[:] = frees[k]
             return True
     return False
 
@@ -191,24 +203,42 @@ def _lookup(zero, patterns, frees, n_cached, free):
 @njit(cache=True)
 def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, flags,
            fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr, cols, ws, patterns,
-           frees, n_cached, free_out, out_q, out_qd, out_qdd, out_p, out_pv, out_pa, out_res,
-           out_status):
+           frees, n_cached, seens, places, n_seens, unconverged, n_unconverged, free_out,
+           out_q, out_qd, out_qdd, out_p, out_pv, out_pa, out_res, out_status):
     """One ordinary frame; 0 when done (state updated, outputs written), else why not."""
     dim, n_pts, nm = ic[I_DIM], ic[I_N_PTS], ic[I_N_MARKERS]
     bound = fc[F_BOUND]
     n = sq.size
     na = angp.shape[0]
     n_pc = n_pts * dim
-    if flags[G_TRACK_FREE]:
-        return 12
     if not math.isfinite(t) or not t > times[T_NEWEST]:
         return 1
+    # Track.reference: no reference for a marker the last frame left undetermined
+    held = np.zeros(nm, np.bool_)
+    ref = tq
+    if flags[G_TRACK_FREE]:
+        ref = tq.copy()
+        for k in range(nm):
+            for c in range(dim):
+                held[k] |= free_out[k * dim + c]
+            if held[k]:
+                for c in range(dim):
+                    ref[k * dim + c] = np.nan
     X = m[:, :dim]
     seen = np.empty(nm, np.bool_)
-    if not _screen(X, dim, nm, tq, fixed, reach, fc[F_MAX_DISTANCE], bound, seen):
+    if not _screen(X, dim, nm, ref, fixed, reach, fc[F_MAX_DISTANCE], bound, seen):
         return 2
     if not seen.any():
         return 3
+    if flags[G_TRACK_FREE]:
+        # Track._reseat: only where this frame's markers place none of the points
+        # undetermined in the last frame (the pattern's placed coordinates met before)
+        placed = np.zeros(n, np.bool_)
+        if not _lookup(seen, seens, places, n_seens, placed):
+            return 12
+        for i in range(n_pc):
+            if placed[i] and free_out[i]:
+                return 12
     # FrameBuilder.prepare
     h = _time_step(t, times[T_LAST])
     if h > fc[F_MAX_GAP]:
@@ -244,7 +274,7 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
         if not math.isfinite(qa):
             return 5
         q_in[i] = q_star[i] if measured[i] else qa
-        if i < nm * dim and (i % dim) == dim - 1 and seen[i // dim]:
+        if i < nm * dim and (i % dim) == dim - 1 and seen[i // dim] and not held[i // dim]:
             k = i // dim
             d2 = 0.0
             for c in range(dim):
@@ -282,7 +312,11 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
         else:
             v[i] = 0.0
             a[i] = 0.0
-    # FrameProjection.project (no outliers), Projector.project (kcp, converged)
+    # FrameProjection.project (no outliers), Projector.project (kcp, converged); a
+    # pattern whose last full projection did not converge goes the Python way at once
+    zero = w <= 0.0
+    if zero.any() and _member(zero, unconverged, n_unconverged):
+        return 8
     q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
     why = _project(q_in, v, a, w, q_in, fc, ic, pairs, L2, angp, const, rowptr, cols, ws,
                    q, qd, qdd, out_res)
@@ -383,7 +417,8 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
 @njit(cache=True)
 def run_frames(T, M, k0, r0, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times,
                flags, fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr, cols, ws,
-               patterns, frees, n_cached, free_out, OT, OQ, OQD, OQDD, OP, OPV, OPA, ORES, OST):
+               patterns, frees, n_cached, seens, places, n_seens, unconverged, n_unconverged,
+               free_out, OT, OQ, OQD, OQDD, OP, OPV, OPA, ORES, OST):
     """
     Frames k0, k0 + 1, ... of (T, M) into output rows r0, r0 + 1, ... while ordinary.
 
@@ -395,7 +430,8 @@ def run_frames(T, M, k0, r0, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful
     while k < T.size:
         why = _frame(T[k], M[k], sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times,
                      flags, fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr,
-                     cols, ws, patterns, frees, n_cached, free_out, OQ[r], OQD[r],
+                     cols, ws, patterns, frees, n_cached, seens, places, n_seens,
+                     unconverged, n_unconverged, free_out, OQ[r], OQD[r],
                      OQDD[r], OP[r], OPV[r], OPA[r], ORES[r], OST[r])
         if why:
             return k - k0, why

@@ -5,8 +5,9 @@ An ordinary frame is one that `kc_ros.core.frame_kernels.run_frames` can take: t
 method kcp with its compiled kernel, the Newmark path (``smoother.lag_frames`` 0, no
 'auto' value left to choose), no per-marker weights; and a frame of a stream already
 going (not its first, no restart after a gap), all of whose markers are plausible, whose
-warm start is the last output (not replaced, no point left undetermined by the last
-frame), whose projection converges at once (no ``_kcp_determined`` fallback) and after
+warm start is the last output (not replaced; no point left undetermined by the last
+frame placed again by this one's markers, with a pattern of seen markers already met),
+whose projection converges at once (no ``_kcp_determined`` fallback) and after
 each reweighting pass of ``outliers.threshold`` (no marker distance at one of its
 decisions), with a pattern of unmeasured coordinates already met (its undetermined
 coordinates cached) and a healthy state after it. Every other frame goes the
@@ -115,7 +116,7 @@ class FramePath:
                        np.ascontiguousarray(frames._reach, float),
                        np.ascontiguousarray(model.fixed[:, :dim], float), pairs, L2, angp,
                        const, *pattern, workspace(self.n, *pattern))
-        self._cached = -1
+        self._cached = self._n_placed = self._unconverged_version = -1
         self._doubt = np.zeros(self.n, bool)
         self._free = np.zeros(self.n, bool)
         self._no_angles = np.zeros(0)
@@ -151,6 +152,31 @@ class FramePath:
             self._cached = len(keys)
         return self._patterns, self._frees, self._cached
 
+    def _placed(self, cache):
+        """The track's placed coordinates by seen pattern as arrays (when it grew)."""
+        if len(cache) != self._n_placed:
+            keys = list(cache)
+            nm = self.model.n_markers
+            self._seens = np.array([np.frombuffer(k, bool) for k in keys],
+                                   bool).reshape(len(keys), nm)
+            self._places = np.array([cache[k] for k in keys], bool).reshape(len(keys), self.n)
+            self._n_placed = len(keys)
+        return self._seens, self._places, self._n_placed
+
+    def _unconverged(self):
+        """
+        The projector's weight-0 patterns whose last full projection did not converge, as
+        an array: a frame of one goes the Python way at once (the kernel's attempt would
+        fail too and be done again there); a pattern leaves them when it converges again.
+        """
+        proj = self.projector
+        if proj.unconverged_version != self._unconverged_version:
+            keys = list(proj.unconverged)
+            self._unconverged_rows = np.array([np.frombuffer(k, bool) for k in keys],
+                                              bool).reshape(len(keys), self.n)
+            self._unconverged_version = proj.unconverged_version
+        return self._unconverged_rows, len(self._unconverged_rows)
+
     def run(self, pipe, T, M, k0, rows, r0):
         """
         Frames k0... of (T, M) the compiled way while ordinary, into rows r0...
@@ -160,7 +186,7 @@ class FramePath:
         """
         est, sm, track, fb = pipe._estimator, pipe.smoother, pipe._track, pipe._frames
         if not (pipe._tuned_now and not pipe._held and est is self.estimator
-                and track.q is not None and track.free is None and track.converged
+                and track.q is not None and track.converged
                 and track.t is not None and fb.last_t is not None
                 and (fb._angle_ref is not None or not self.n_angles)):
             self.declined['state'] += 1
@@ -173,14 +199,18 @@ class FramePath:
             doubt = self._doubt
         newest = pipe._t_newest
         times = np.array([fb.last_t, track.t, -np.inf if newest is None else newest])
-        flags = np.array([est._doubtful is not None, 0], np.int64)
+        flags = np.array([est._doubtful is not None, track.free is not None], np.int64)
+        if track.free is not None:
+            self._free[:] = track.free
         ang = fb._angle_ref if self.n_angles else self._no_angles
         patterns, frees, n_cached = self._tables()
+        seens, places, n_seens = self._placed(track.placed)
+        unconverged, n_unconverged = self._unconverged()
         done, why = fk.run_frames(
             T, M, k0, r0, sm.q, sm.v, sm.a, sm._count, track.q, track.qd, track.qdd, ang,
             doubt, times, flags, fc, self.ic, *self.consts, patterns, frees, n_cached,
-            self._free, rows.t, rows.q, rows.qd, rows.qdd, rows.p, rows.pv, rows.pa,
-            rows.res, rows.status)
+            seens, places, n_seens, unconverged, n_unconverged, self._free, rows.t, rows.q,
+            rows.qd, rows.qdd, rows.p, rows.pv, rows.pa, rows.res, rows.status)
         if why:
             self.declined[fk.NOT_ORDINARY[why]] += 1
         if done:

@@ -114,6 +114,7 @@ class Projector:
         self.phi_tol = tolerance * scale * scale
         self._free_cache = {}
         self._sub_cache = {}
+        self.unconverged, self.unconverged_version = {}, 0   # see _note_unconverged
         self._body_point_rows = body_point_rows(model)
         self._drivers = model.driver_index
         not_driver = np.ones(model.n_coords, bool)
@@ -165,9 +166,22 @@ class Projector:
         if self.method == 'raw':
             return self._raw(q_star, qd_star, qdd_star)
         proj = self._kcp(q_star, qd_star, qdd_star, weights, q_start, multipliers)
+        zero = np.asarray(weights) <= 0.0
+        if zero.any():
+            self._note_unconverged(zero.tobytes(), not proj.converged)
         if not proj.converged:
             proj = self._kcp_determined(proj, q_star, qd_star, qdd_star, weights, q_start)
         return proj
+
+    def _note_unconverged(self, key, failed):
+        """The weight-0 patterns whose last full projection failed (the compiled path's)."""
+        known = key in self.unconverged
+        if failed and not known and len(self.unconverged) < 256:
+            self.unconverged[key] = None
+            self.unconverged_version += 1
+        elif known and not failed:
+            del self.unconverged[key]
+            self.unconverged_version += 1
 
     def _kcp_determined(self, proj, q_star, qd_star, qdd_star, weights, q_start):
         """
@@ -215,7 +229,7 @@ class Projector:
             cons = self.cons
             sub = copy.copy(self)
             sub.cons = cons.subset(keep)
-            sub._free_cache, sub._sub_cache = {}, {}
+            sub._free_cache, sub._sub_cache, sub.unconverged = {}, {}, {}
             sub._kargs = (cons.dimension, cons.n_points, np.array(sub.cons.pairs),
                           np.array(sub.cons.squared_lengths), np.array(cons.angle_points),
                           np.array(cons.constant_points))

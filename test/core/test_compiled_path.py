@@ -176,6 +176,39 @@ def test_chain40_batch_is_push_frame_by_frame():
     check_batch(chain_model(), load_params(None, {}), t, m, 0.8)
 
 
+def test_frames_after_an_unseen_body_go_the_compiled_way_as_push():
+    # The last body of the chain unseen for 30 frames: its points are undetermined (held)
+    # and the frames after the first of them are ordinary until its markers come back
+    # (then its points start from their own markers: the Python way).
+    t, m = chain_trial(duration=0.6, rate=100.0, noise=0.002)
+    m = m.copy()
+    m[10:40, 35:] = np.nan
+    m[22, 3] = np.nan            # and another pattern among them
+    pipe = check_batch(chain_model(), load_params(None, {}), t, m, 0.85)
+    assert pipe._track.placed       # the patterns met with held points
+
+
+class _Forgetful(dict):
+    """A `Track.placed` that keeps nothing: every frame computes its placed points."""
+
+    def setdefault(self, key, value):
+        return value
+
+
+def test_the_placed_patterns_change_no_output():
+    t, m = chain_trial(duration=0.6, rate=100.0, noise=0.002)
+    m = m.copy()
+    m[10:40, 35:] = np.nan
+    m[15:30, :5] = np.nan
+    params = load_params(None, {})
+    want, _, _ = reference(chain_model(), params, t, m, [None] * len(t))
+    pipe = Pipeline(chain_model(), params)
+    pipe.compiled = False
+    pipe._track.placed = _Forgetful()
+    ests = [e for k in range(len(t)) for e in pipe.push(t[k], m[k])]
+    assert_same(want, Trajectory.from_estimates(ests))
+
+
 @pytest.mark.skipif(not WALK.is_file(), reason=f'the measured trial {WALK} is absent')
 def test_a_measured_walk_with_occlusions_is_push_frame_by_frame():
     from kc_ros.io.mocap_files import read_mocap

@@ -103,6 +103,10 @@ class Track:
     replaced : int
         Warm starts replaced by a first guess (all of it, or the points of a body seen
         again).
+    placed : dict
+        Seen pattern (``seen.tobytes()``) -> the coordinates a frame of that pattern placed
+        (`first_guess` with ``placed``), as met by `warm_start`: the compiled frame path
+        takes a frame after undetermined points where none of them is placed again.
 
     """
 
@@ -111,6 +115,7 @@ class Track:
         self._model = model
         self._angles = angles
         self.replaced = 0
+        self.placed = {}     # seen pattern (bytes) -> coordinates its markers place
         self.reset()
 
     def reset(self):
@@ -192,7 +197,13 @@ class Track:
         """Points undetermined in the last frame that this frame's markers place: its guess."""
         model = self._model
         n_pc = model.n_points * model.dimension
+        key = frame.seen.tobytes()
+        placed = self.placed.get(key)
+        if placed is not None and not (self.free[:n_pc] & placed[:n_pc]).any():
+            return q          # nothing to take (the pattern places what it placed before)
         guess, placed = self._first_guess(frame.q_star, frame.seen, placed=True)
+        if len(self.placed) < 256:
+            self.placed.setdefault(key, placed)
         take = self.free & placed
         take[n_pc:] = False
         if not take.any():
