@@ -34,12 +34,11 @@ iterate), which keeps the system solvable where the constraints do not
 determine the coordinate; such a coordinate is reported as unrecoverable.
 """
 
-import copy
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from kc_ros.core.held import body_point_rows, weakly_held
+from kc_ros.core.held import body_point_rows, project_determined
 
 METHODS = ('kcp', 'kc', 'raw')
 _EPS_WEIGHT = 1e-3     # damping of weight-0 coordinates (in the matrix only: no bias)
@@ -165,10 +164,16 @@ class Projector:
             return self._kc(q_star, qd_star, qdd_star, weights, q_start)
         if self.method == 'raw':
             return self._raw(q_star, qd_star, qdd_star)
-        proj = self._kcp(q_star, qd_star, qdd_star, weights, q_start, multipliers)
         zero = np.asarray(weights) <= 0.0
-        if zero.any():
-            self._note_unconverged(zero.tobytes(), not proj.converged)
+        key = zero.tobytes() if zero.any() else None
+        if key in self.unconverged:
+            # The last full projection of this pattern failed: its determined part first.
+            proj = self._kcp_determined(None, q_star, qd_star, qdd_star, weights, q_start)
+            if proj is not None:
+                return proj
+        proj = self._kcp(q_star, qd_star, qdd_star, weights, q_start, multipliers)
+        if key is not None:
+            self._note_unconverged(key, not proj.converged)
         if not proj.converged:
             proj = self._kcp_determined(proj, q_star, qd_star, qdd_star, weights, q_start)
         return proj
@@ -184,58 +189,8 @@ class Projector:
             self.unconverged_version += 1
 
     def _kcp_determined(self, proj, q_star, qd_star, qdd_star, weights, q_start):
-        """
-        A frame that did not converge, projected again without its undetermined points.
-
-        Where bodies are seen by too few markers (a subject entering the volume), the
-        points the markers leave undetermined (free at the start, as `_free` finds them:
-        their outputs are NaN anyway) still carry their distance constraints, and the
-        projection, dragging their garbage start along directions of tiny damping, can
-        wander or break down. Here the distances that touch such a point are left out:
-        the determined part is projected alone (the undetermined points stay put, free)
-        and converges as a frame that sees only it would. Kept when it converges.
-        """
-        w = np.asarray(weights, float)
-        q0 = np.asarray(q_star if q_start is None else q_start, float)
-        zero = w <= 0.0
-        if not zero.any() or not np.isfinite(q0).all():
-            return proj
-        free = self._free(self.cons.evaluate(q0)[1], zero)
-        dim, n_pts = self.cons.dimension, self.cons.n_points
-        free_pts = free[:n_pts * dim].reshape(n_pts, dim).any(axis=1)
-        free_pts |= weakly_held(self._body_point_rows,
-                                zero[:n_pts * dim].reshape(n_pts, dim).any(axis=1), dim)
-        touches = np.zeros(self.cons.n_dist, bool)
-        for c in (0, 1):
-            idx = self.cons.pairs[:, c]
-            inner = idx < n_pts
-            touches[inner] |= free_pts[idx[inner]]
-        if not touches.any():
-            return proj
-        sub = self._sub_projector(~touches)
-        again = sub._kcp(q_star, qd_star, qdd_star, w, q0, None)
-        if not again.converged:
-            return proj
-        lam = np.zeros(self.cons.n_constraints)
-        keep = np.concatenate((~touches, np.ones(self.cons.n_angles, bool)))
-        lam[keep] = again.multipliers
-        return replace(again, multipliers=lam, free=again.free | free)
-
-    def _sub_projector(self, keep):
-        """This projector on the distance constraints ``keep`` only (cached)."""
-        key = keep.tobytes()
-        sub = self._sub_cache.get(key)
-        if sub is None:
-            cons = self.cons
-            sub = copy.copy(self)
-            sub.cons = cons.subset(keep)
-            sub._free_cache, sub._sub_cache, sub.unconverged = {}, {}, {}
-            sub._kargs = (cons.dimension, cons.n_points, np.array(sub.cons.pairs),
-                          np.array(sub.cons.squared_lengths), np.array(cons.angle_points),
-                          np.array(cons.constant_points))
-            if len(self._sub_cache) < 64:
-                self._sub_cache[key] = sub
-        return sub
+        """`kc_ros.core.held.project_determined` (its undetermined points left out)."""
+        return project_determined(self, proj, q_star, qd_star, qdd_star, weights, q_start)
 
     # -- KCP ----------------------------------------------------------------------------
     def _kcp(self, q_star, qd_star, qdd_star, weights, q_start, lam):
