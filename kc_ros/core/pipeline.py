@@ -154,6 +154,8 @@ class Pipeline(TuningMixin):
             self._frames.reset()
             self._track.reset()
             self._estimator.reset()
+        if self.projector is not None:
+            self.projector.forget()
 
     @property
     def estimator(self):

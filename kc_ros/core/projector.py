@@ -178,6 +178,11 @@ class Projector:
             proj = self._kcp_determined(proj, q_star, qd_star, qdd_star, weights, q_start)
         return proj
 
+    def forget(self):
+        """Forget the patterns met (a new stream: its results must not depend on them)."""
+        self.unconverged.clear()
+        self.unconverged_version += 1
+
     def _note_unconverged(self, key, failed):
         """The weight-0 patterns whose last full projection failed (the compiled path's)."""
         known = key in self.unconverged

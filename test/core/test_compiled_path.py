@@ -209,6 +209,21 @@ def test_the_placed_patterns_change_no_output():
     assert_same(want, Trajectory.from_estimates(ests))
 
 
+def test_bodies_barely_seen_project_their_determined_part_as_push():
+    # The first body unseen and the second with 1 of its 5 markers for 30 frames: the full
+    # projection fails, the determined part converges; later frames of that pattern go
+    # that way first.
+    t, m = chain_trial(duration=0.6, rate=100.0, noise=0.002)
+    m = m.copy()
+    m[10:40, :9] = np.nan
+    pipe = check_batch(chain_model(), load_params(None, {}), t, m, 0.4)
+    assert pipe.projector.unconverged
+    after = pipe.run(t, m)          # run starts a new stream: what it met is forgotten
+    fresh = Pipeline(chain_model(), load_params(None, {})).run(t, m)
+    assert_same(fresh, after, tol=0.0)
+    assert np.asarray(after.converged).all()
+
+
 @pytest.mark.skipif(not WALK.is_file(), reason=f'the measured trial {WALK} is absent')
 def test_a_measured_walk_with_occlusions_is_push_frame_by_frame():
     from kc_ros.io.mocap_files import read_mocap
