@@ -313,7 +313,8 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
             v[i] = 0.0
             a[i] = 0.0
     # FrameProjection.project (no outliers), Projector.project (kcp, converged); a
-    # pattern whose last full projection did not converge goes the Python way at once
+    # pattern whose last full projection failed (its determined part converging) goes the
+    # Python way at once
     zero = w <= 0.0
     if zero.any() and _member(zero, unconverged, n_unconverged):
         return 8

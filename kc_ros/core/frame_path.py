@@ -165,9 +165,10 @@ class FramePath:
 
     def _unconverged(self):
         """
-        The projector's weight-0 patterns whose last full projection did not converge, as
-        an array: a frame of one goes the Python way at once (the kernel's attempt would
-        fail too and be done again there); a pattern leaves them when it converges again.
+        The projector's weight-0 patterns whose last full projection did not converge (and
+        whose determined part did), as an array: a frame of one goes the Python way at once
+        (which projects its determined part first); a pattern leaves them when its full
+        projection converges again.
         """
         proj = self.projector
         if proj.unconverged_version != self._unconverged_version:

@@ -166,17 +166,22 @@ class Projector:
             return self._raw(q_star, qd_star, qdd_star)
         zero = np.asarray(weights) <= 0.0
         key = zero.tobytes() if zero.any() else None
-        if key in self.unconverged:
-            # The last full projection of this pattern failed: its determined part first.
-            proj = self._kcp_determined(None, q_star, qd_star, qdd_star, weights, q_start)
-            if proj is not None:
-                return proj
+        first = key in self.unconverged   # the last full projection of it failed
+        if first:
+            again = self._kcp_determined(None, q_star, qd_star, qdd_star, weights, q_start)
+            if again is not None:
+                return again
         proj = self._kcp(q_star, qd_star, qdd_star, weights, q_start, multipliers)
-        if key is not None:
-            self._note_unconverged(key, not proj.converged)
-        if not proj.converged:
-            proj = self._kcp_determined(proj, q_star, qd_star, qdd_star, weights, q_start)
-        return proj
+        if proj.converged or key is None:
+            if key is not None:
+                self._note_unconverged(key, False)
+            return proj
+        again = None if first else self._kcp_determined(None, q_star, qd_star, qdd_star,
+                                                        weights, q_start)
+        if again is None:
+            return proj
+        self._note_unconverged(key, True)
+        return again
 
     def forget(self):
         """Forget the patterns met (a new stream: its results must not depend on them)."""
@@ -184,7 +189,7 @@ class Projector:
         self.unconverged_version += 1
 
     def _note_unconverged(self, key, failed):
-        """The weight-0 patterns whose last full projection failed (the compiled path's)."""
+        """Patterns (weight 0) whose full projection failed and determined part converged."""
         known = key in self.unconverged
         if failed and not known and len(self.unconverged) < 256:
             self.unconverged[key] = None

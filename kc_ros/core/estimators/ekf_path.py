@@ -68,6 +68,7 @@ class EkfPath(LaggedEstimator):
         self.restarts = 0              # frames that found no consistent update and restarted
         self.smoothing_fallbacks = 0   # smoothed frames that kept the filtered estimate
         self._emitted = -1
+        self._alone = None   # the last frame's projection of its markers alone
 
     def report(self):
         """Restarts, smoothing fallbacks, repartitions and projected updates."""
@@ -208,7 +209,7 @@ class EkfPath(LaggedEstimator):
         """
         With ``outliers.threshold`` > 0: factors of the markers the model cannot fit, or None.
 
-        The frame's raw markers are projected as by KCP and reweighted
+        The frame's raw markers are projected alone as by KCP and reweighted
         (`FrameProjection.reweight`): a marker farther than the threshold from the
         consistent frame is down-weighted. The test is on the frame alone: after the EKF's
         update the distances would also hold the filter's lag behind fast motion (a foot at
@@ -216,9 +217,19 @@ class EkfPath(LaggedEstimator):
         """
         if self.projection.threshold <= 0:
             return None
-        q_in = np.where(frame.measured, frame.q_star, self.track.warm_start(frame))
-        zeros = np.zeros_like(q_in)
-        proj = self.projector.project(q_in, zeros, zeros, frame.w, q_start=q_in)
+        # Started from the last frame's projection of its markers alone (the filter's own
+        # points, a joint centre centimetres off, lead it to a far minimum or none), else
+        # from this frame's first guess.
+        last = None if frame.restart else self._alone
+        for start in ((last, None) if last is not None else (None,)):
+            if start is None:
+                start = self.track.first_guess(frame)
+            q_in = np.where(frame.measured, frame.q_star, start)
+            zeros = np.zeros_like(q_in)
+            proj = self.projector.project(q_in, zeros, zeros, frame.w, q_start=q_in)
+            if proj.converged:
+                break
+        self._alone = proj.q.copy() if proj.converged else None
         if not np.isfinite(proj.q).all():
             return None
         return self.projection.reweight(proj, frame.X, frame.seen, q_in, zeros, zeros,
