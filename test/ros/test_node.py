@@ -327,7 +327,7 @@ def send_and_compare(graph, msgs, expected):
 def check_stream(graph, frames, expected, model_path=None):
     """Every output of every frame: stamp, frame_id, and values equal to `expected`."""
     keys = [stamp_to_ns(c.header.stamp) for c in frames]
-    graph.spin_until(lambda: all(k in graph.outputs[n] for n in OUTPUTS for k in keys), 20.0,
+    graph.spin_until(lambda: all(k in graph.outputs[n] for n in OUTPUTS for k in keys), 60.0,
                      'every output of every frame')
     model = load_model(model_path or load_params(PARAMS_FILE).model_path())
     assert sorted(expected) == keys
@@ -364,10 +364,16 @@ def check_stream(graph, frames, expected, model_path=None):
 
 @pytest.fixture(scope='module')
 def shared(tmp_path_factory, trial):
-    """One node process (diagnostics every 0.2 s) and a connected test graph."""
+    """
+    One node process (diagnostics every 0.2 s) and a connected test graph.
+
+    Its writers keep 1000 messages (``qos_depth``): the 100 frames that 'auto' holds come
+    out at once, and with the default 100 a test process slowed by the other tests could
+    miss the first of them (a keep-last writer drops what its reader has not taken yet).
+    """
     domain = new_domain()
     proc = NodeProcess(tmp_path_factory.mktemp('shared'), domain, '-p',
-                       'diagnostics_period:=0.2')
+                       'diagnostics_period:=0.2', '-p', 'qos_depth:=1000')
     graph = Graph(domain, proc=proc)
     try:
         graph.connect()
