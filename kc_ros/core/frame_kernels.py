@@ -25,7 +25,7 @@ from kc_ros.core.kcp_solve import kcp_fast
 # Why a frame is not ordinary (what `run_frames` returns; 0: the run ended).
 NOT_ORDINARY = ('', 'time', 'screen', 'all_missing', 'restart', 'warm_start', 'smoother',
                 'projection', 'not_converged', 'free_pattern', 'breakdown', 'unhealthy',
-                'track_free', 'outliers')
+                'track_free', 'outliers', 'full_failed')
 # Indices of the constant arrays (`pack` in kc_ros.core.frame_path).
 F_MAX_DISTANCE, F_MAX_GAP, F_GAMMA, F_BETA, F_CUTOFF, F_DAMPING, F_LENGTH, F_ALPHA, \
     F_DQ_TOL, F_PHI_TOL, F_EPS, F_BOUND, F_OUTLIER = range(13)
@@ -136,7 +136,7 @@ def _project(q_in, v, a, w, q_start, fc, ic, pairs, L2, angp, const, rowptr, col
         return 7
     for i in range(q.size):
         if not math.isfinite(q[i]):
-            return 8
+            return 10
     if not conv:
         return 8
     res[0] = r
@@ -204,7 +204,7 @@ def _member(zero, patterns, n_patterns):
 def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, flags,
            fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr, cols, ws, patterns,
            frees, n_cached, seens, places, n_seens, unconverged, n_unconverged, free_out,
-           out_q, out_qd, out_qdd, out_p, out_pv, out_pa, out_res, out_status):
+           zero_out, out_q, out_qd, out_qdd, out_p, out_pv, out_pa, out_res, out_status):
     """One ordinary frame; 0 when done (state updated, outputs written), else why not."""
     dim, n_pts, nm = ic[I_DIM], ic[I_N_PTS], ic[I_N_MARKERS]
     bound = fc[F_BOUND]
@@ -321,6 +321,11 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
     q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
     why = _project(q_in, v, a, w, q_in, fc, ic, pairs, L2, angp, const, rowptr, cols, ws,
                    q, qd, qdd, out_res)
+    if why == 8 and zero.any():
+        # the full projection failed: the Python way projects the determined part first
+        # (`Projector.full_failed`), not the same full projection again
+        zero_out[:] = zero
+        return 14
     if why:
         return why
     # FrameProjection.reweight (outliers.threshold c > 0)
@@ -419,7 +424,7 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
 def run_frames(T, M, k0, r0, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times,
                flags, fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr, cols, ws,
                patterns, frees, n_cached, seens, places, n_seens, unconverged, n_unconverged,
-               free_out, OT, OQ, OQD, OQDD, OP, OPV, OPA, ORES, OST):
+               free_out, zero_out, OT, OQ, OQD, OQDD, OP, OPV, OPA, ORES, OST):
     """
     Frames k0, k0 + 1, ... of (T, M) into output rows r0, r0 + 1, ... while ordinary.
 
@@ -432,7 +437,7 @@ def run_frames(T, M, k0, r0, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful
         why = _frame(T[k], M[k], sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times,
                      flags, fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr,
                      cols, ws, patterns, frees, n_cached, seens, places, n_seens,
-                     unconverged, n_unconverged, free_out, OQ[r], OQD[r],
+                     unconverged, n_unconverged, free_out, zero_out, OQ[r], OQD[r],
                      OQDD[r], OP[r], OPV[r], OPA[r], ORES[r], OST[r])
         if why:
             return k - k0, why

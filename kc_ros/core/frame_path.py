@@ -119,6 +119,7 @@ class FramePath:
         self._cached = self._n_placed = self._unconverged_version = -1
         self._doubt = np.zeros(self.n, bool)
         self._free = np.zeros(self.n, bool)
+        self._zero = np.zeros(self.n, bool)     # the weight-0 pattern of a full_failed frame
         self._no_angles = np.zeros(0)
         self.compiled_frames = 0
         self.declined = dict.fromkeys(fk.NOT_ORDINARY[1:] + ('state',), 0)
@@ -210,10 +211,12 @@ class FramePath:
         done, why = fk.run_frames(
             T, M, k0, r0, sm.q, sm.v, sm.a, sm._count, track.q, track.qd, track.qdd, ang,
             doubt, times, flags, fc, self.ic, *self.consts, patterns, frees, n_cached,
-            seens, places, n_seens, unconverged, n_unconverged, self._free, rows.t, rows.q,
-            rows.qd, rows.qdd, rows.p, rows.pv, rows.pa, rows.res, rows.status)
+            seens, places, n_seens, unconverged, n_unconverged, self._free, self._zero,
+            rows.t, rows.q, rows.qd, rows.qdd, rows.p, rows.pv, rows.pa, rows.res, rows.status)
         if why:
             self.declined[fk.NOT_ORDINARY[why]] += 1
+            if fk.NOT_ORDINARY[why] == 'full_failed':
+                self.projector.full_failed(self._zero)
         if done:
             fb.last_t = track.t = pipe._t_newest = float(times[fk.T_LAST])
             fb._count += done

@@ -171,6 +171,7 @@ class Projector:
             again = self._kcp_determined(None, q_star, qd_star, qdd_star, weights, q_start)
             if again is not None:
                 return again
+            self._note_unconverged(key, False)      # nor did its determined part converge
         proj = self._kcp(q_star, qd_star, qdd_star, weights, q_start, multipliers)
         if proj.converged or key is None:
             if key is not None:
@@ -182,6 +183,10 @@ class Projector:
             return proj
         self._note_unconverged(key, True)
         return again
+
+    def full_failed(self, zero):
+        """A full projection with weight-0 pattern ``zero`` just failed (the frame kernel's)."""
+        self._note_unconverged(np.asarray(zero, bool).tobytes(), True)
 
     def forget(self):
         """Forget the patterns met (a new stream: its results must not depend on them)."""

@@ -218,6 +218,8 @@ def test_bodies_barely_seen_project_their_determined_part_as_push():
     m[10:40, :9] = np.nan
     pipe = check_batch(chain_model(), load_params(None, {}), t, m, 0.4)
     assert pipe.projector.unconverged
+    # the kernel's failed full projection was not done again the Python way
+    assert FramePath.of(pipe).declined['full_failed'] >= 1
     after = pipe.run(t, m)          # run starts a new stream: what it met is forgotten
     fresh = Pipeline(chain_model(), load_params(None, {})).run(t, m)
     assert_same(fresh, after, tol=0.0)
