@@ -18,31 +18,15 @@ import math
 import numpy as np
 from numba import njit
 
-from kc_ros.core._kernels import _chol_solve, convective, evaluate
+from kc_ros.core._kernels import _chol_solve, _normal_matrix, convective, evaluate
 
 _EPS = np.finfo(np.float64).eps
 
 
 @njit(cache=True)
 def normal_matrix(A, M):
-    """M = A^T A, accumulated row by row over the nonzeros of A."""
-    m, n = A.shape
-    M[:, :] = 0.0
-    idx = np.empty(n, np.int64)
-    for r in range(m):
-        nnz = 0
-        for j in range(n):
-            if A[r, j] != 0.0:
-                idx[nnz] = j
-                nnz += 1
-        for a in range(nnz):
-            ja = idx[a]
-            ga = A[r, ja]
-            for b in range(a + 1):
-                M[ja, idx[b]] += ga * A[r, idx[b]]
-    for i in range(n):
-        for j in range(i):
-            M[j, i] = M[i, j]
+    """M = A^T A (`_kernels._normal_matrix` without weights, alpha 1: the same arithmetic)."""
+    _normal_matrix(A, np.zeros(A.shape[1]), 1.0, M)
 
 
 @njit(cache=True)
