@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
-from kc_ros.core._kernels import _merit
+from kc_ros.core._kernels import _add_distance_hessian as _hessian, _merit
 from kc_ros.core.kcp_kernel import angle_values, convective, evaluate
 
 
@@ -190,22 +190,6 @@ def _mask(phi, J, rowptr, cols, nd, dep, jac):
             if jac:
                 for e in range(rowptr[nd + j], rowptr[nd + j + 1]):
                     J[nd + j, cols[e]] = 0.0
-
-
-@njit(cache=True)
-def _hessian(M, mu, pairs, dim, n_pts):
-    """`_kernels._add_distance_hessian`."""
-    for k in range(pairs.shape[0]):
-        i, j = pairs[k, 0], pairs[k, 1]
-        v = 2.0 * mu[k]
-        for c in range(dim):
-            if i < n_pts:
-                M[i * dim + c, i * dim + c] += v
-            if j < n_pts:
-                M[j * dim + c, j * dim + c] += v
-            if i < n_pts and j < n_pts:
-                M[i * dim + c, j * dim + c] -= v
-                M[j * dim + c, i * dim + c] -= v
 
 
 @njit(cache=True)
