@@ -19,6 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
+from kc_ros.core.kc_kernels import kc_project
 from kc_ros.core.kcp_kernel import angle_values
 from kc_ros.core.kcp_solve import kcp_fast
 
@@ -28,8 +29,8 @@ NOT_ORDINARY = ('', 'time', 'screen', 'all_missing', 'restart', 'warm_start', 's
                 'track_free', 'outliers', 'full_failed')
 # Indices of the constant arrays (`pack` in kc_ros.core.frame_path).
 F_MAX_DISTANCE, F_MAX_GAP, F_GAMMA, F_BETA, F_CUTOFF, F_DAMPING, F_LENGTH, F_ALPHA, \
-    F_DQ_TOL, F_PHI_TOL, F_EPS, F_BOUND, F_OUTLIER = range(13)
-I_DIM, I_N_PTS, I_N_MARKERS, I_MAX_IT, I_REFINE, I_OUT_IT = range(6)
+    F_DQ_TOL, F_PHI_TOL, F_EPS, F_BOUND, F_OUTLIER, F_REGULAR = range(14)
+I_DIM, I_N_PTS, I_N_MARKERS, I_MAX_IT, I_REFINE, I_OUT_IT, I_KC = range(7)
 # Indices of the state's scalars: times (s) and flags.
 T_LAST, T_TRACK, T_NEWEST = range(3)
 G_DOUBTFUL, G_TRACK_FREE = range(2)
@@ -119,17 +120,37 @@ def _screen(X, dim, nm, ref, fixed, reach, max_distance, bound, seen):
 
 
 @njit(cache=True)
-def _project(q_in, v, a, w, q_start, fc, ic, pairs, L2, angp, const, rowptr, cols, ws, q,
-             qd, qdd, res):
+def _kc(q_in, v, a, q_start, fc, ic, pairs, L2, angp, const, kcd, kcu, q, qd, qdd):
+    """`KcProjector._kc` into q, qd, qdd: (ok, residuals, iterations, converged)."""
+    kq, kqd, kqdd, phi, J, c, it, conv = kc_project(
+        q_in, v, a, q_start, kcd, kcu, fc[F_DQ_TOL], fc[F_PHI_TOL], ic[I_MAX_IT],
+        fc[F_REGULAR], ic[I_DIM], ic[I_N_PTS], pairs, L2, angp, const)
+    q[:] = kq
+    qd[:] = kqd
+    qdd[:] = kqdd
+    vel = J @ kqd
+    acc = J @ kqdd + c
+    return True, np.sqrt(np.sum(phi * phi)), np.sqrt(np.sum(vel * vel)), \
+        np.sqrt(np.sum(acc * acc)), it, conv
+
+
+@njit(cache=True)
+def _project(q_in, v, a, w, q_start, fc, ic, pairs, L2, angp, const, rowptr, cols, ws,
+             kcd, kcu, q, qd, qdd, res):
     """
-    `Projector.project` (kcp) into q, qd, qdd and res (residuals, iterations); 0 when it
-    converged to finite values, else why not (an index of `NOT_ORDINARY`).
+    `Projector.project` (kcp, or kc where ``ic[I_KC]``) into q, qd, qdd and res
+    (residuals, iterations); 0 when it converged to finite values, else why not (an index
+    of `NOT_ORDINARY`).
     """
     try:
-        ok, r, vr, ar, it, conv = kcp_fast(
-            q_in, v, a, w, q_start, fc[F_ALPHA], fc[F_DQ_TOL], fc[F_PHI_TOL], ic[I_MAX_IT],
-            ic[I_REFINE], fc[F_EPS], ic[I_DIM], ic[I_N_PTS], pairs, L2, angp, const,
-            rowptr, cols, ws, q, qd, qdd)
+        if ic[I_KC]:
+            ok, r, vr, ar, it, conv = _kc(q_in, v, a, q_start, fc, ic, pairs, L2, angp,
+                                          const, kcd, kcu, q, qd, qdd)
+        else:
+            ok, r, vr, ar, it, conv = kcp_fast(
+                q_in, v, a, w, q_start, fc[F_ALPHA], fc[F_DQ_TOL], fc[F_PHI_TOL],
+                ic[I_MAX_IT], ic[I_REFINE], fc[F_EPS], ic[I_DIM], ic[I_N_PTS], pairs, L2,
+                angp, const, rowptr, cols, ws, q, qd, qdd)
     except Exception:
         return 7
     if not ok:
@@ -202,9 +223,10 @@ def _member(zero, patterns, n_patterns):
 
 @njit(cache=True)
 def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, flags,
-           fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr, cols, ws, patterns,
-           frees, n_cached, seens, places, n_seens, unconverged, n_unconverged, free_out,
-           zero_out, out_q, out_qd, out_qdd, out_p, out_pv, out_pa, out_res, out_status):
+           fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr, cols, ws, kcd, kcu,
+           kc_free, patterns, frees, n_cached, seens, places, n_seens, unconverged,
+           n_unconverged, free_out, zero_out, out_q, out_qd, out_qdd, out_p, out_pv, out_pa,
+           out_res, out_status):
     """One ordinary frame; 0 when done (state updated, outputs written), else why not."""
     dim, n_pts, nm = ic[I_DIM], ic[I_N_PTS], ic[I_N_MARKERS]
     bound = fc[F_BOUND]
@@ -320,8 +342,8 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
         return 8
     q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
     why = _project(q_in, v, a, w, q_in, fc, ic, pairs, L2, angp, const, rowptr, cols, ws,
-                   q, qd, qdd, out_res)
-    if why == 8 and zero.any():
+                   kcd, kcu, q, qd, qdd, out_res)
+    if why == 8 and zero.any() and not ic[I_KC]:
         # the full projection failed: the Python way projects the determined part first
         # (`Projector.full_failed`), not the same full projection again
         zero_out[:] = zero
@@ -348,7 +370,7 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
                 for c in range(dim):
                     w_out[p * dim + c] = w[p * dim + c] * down[p]
             why = _project(q_in, v, a, w_out, q.copy(), fc, ic, pairs, L2, angp, const,
-                           rowptr, cols, ws, q, qd, qdd, out_res)
+                           rowptr, cols, ws, kcd, kcu, q, qd, qdd, out_res)
             if why:
                 return why
         w = w_out
@@ -358,7 +380,9 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
                     measured[p * dim + c] = False
     zero = w <= 0.0
     free = np.zeros(n, np.bool_)
-    if zero.any() and not _lookup(zero, patterns, frees, n_cached, free):
+    if ic[I_KC]:
+        free[:] = kc_free        # `KcProjector._kc`: the same for every frame
+    elif zero.any() and not _lookup(zero, patterns, frees, n_cached, free):
         return 9
     for i in range(n):
         if not (math.isfinite(qd[i]) and math.isfinite(qdd[i]) and abs(q[i]) <= bound):
@@ -423,8 +447,9 @@ def _frame(t, m, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times, fla
 @njit(cache=True)
 def run_frames(T, M, k0, r0, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times,
                flags, fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr, cols, ws,
-               patterns, frees, n_cached, seens, places, n_seens, unconverged, n_unconverged,
-               free_out, zero_out, OT, OQ, OQD, OQDD, OP, OPV, OPA, ORES, OST):
+               kcd, kcu, kc_free, patterns, frees, n_cached, seens, places, n_seens,
+               unconverged, n_unconverged, free_out, zero_out, OT, OQ, OQD, OQDD, OP, OPV, OPA,
+               ORES, OST):
     """
     Frames k0, k0 + 1, ... of (T, M) into output rows r0, r0 + 1, ... while ordinary.
 
@@ -436,7 +461,8 @@ def run_frames(T, M, k0, r0, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful
     while k < T.size:
         why = _frame(T[k], M[k], sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times,
                      flags, fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr,
-                     cols, ws, patterns, frees, n_cached, seens, places, n_seens,
+                     cols, ws, kcd, kcu, kc_free, patterns, frees, n_cached, seens, places,
+                     n_seens,
                      unconverged, n_unconverged, free_out, zero_out, OQ[r], OQD[r],
                      OQDD[r], OP[r], OPV[r], OPA[r], ORES[r], OST[r])
         if why:

@@ -24,6 +24,7 @@ from kc_ros.core.estimates import Estimate
 from kc_ros.core.estimators.newmark_path import NewmarkPath
 from kc_ros.core.frames import ABSOLUTE_BOUND
 from kc_ros.core.kcp_kernel import jacobian_pattern
+from kc_ros.core.kc_projector import _REGULAR_TOL
 from kc_ros.core.kcp_solve import workspace
 from kc_ros.core.projector import _EPS_WEIGHT
 
@@ -99,7 +100,7 @@ class FramePath:
         self.n = model.n_coords
         self.shape = (self.n, model.n_points)
         self.n_angles = model.n_angles
-        fc = np.zeros(13)
+        fc = np.zeros(14)
         fc[fk.F_MAX_DISTANCE] = frames.max_distance
         fc[fk.F_MAX_GAP] = frames.max_gap
         fc[fk.F_LENGTH] = model.length_scale
@@ -107,15 +108,19 @@ class FramePath:
             proj.phi_tol
         fc[fk.F_EPS], fc[fk.F_BOUND] = _EPS_WEIGHT, ABSOLUTE_BOUND
         fc[fk.F_OUTLIER] = pipe._projection.threshold   # 0: off
+        fc[fk.F_REGULAR] = _REGULAR_TOL
         self.fc = fc
+        self.kc = proj.method == 'kc'
         self.ic = np.array([dim, model.n_points, model.n_markers, proj.max_iterations,
-                            proj.refinements, pipe._projection.iterations], np.int64)
+                            proj.refinements, pipe._projection.iterations, self.kc], np.int64)
         _, _, pairs, L2, angp, const = proj.kernel_args
         pattern = jacobian_pattern(self.n, dim, model.n_points, pairs, angp)
         self.consts = (np.ascontiguousarray(model.weights, float),
                        np.ascontiguousarray(frames._reach, float),
                        np.ascontiguousarray(model.fixed[:, :dim], float), pairs, L2, angp,
-                       const, *pattern, workspace(self.n, *pattern))
+                       const, *pattern, workspace(self.n, *pattern),
+                       np.asarray(proj._drivers, np.int64), np.asarray(proj._kc_free, np.int64))
+        self._kc_free = np.zeros(self.n, bool)
         self._cached = self._n_placed = self._unconverged_version = -1
         self._doubt = np.zeros(self.n, bool)
         self._free = np.zeros(self.n, bool)
@@ -135,7 +140,8 @@ class FramePath:
             return path
         path = None
         proj = pipe.projector
-        if proj is not None and proj.method == 'kcp' and proj.compiled \
+        if proj is not None and (proj.method == 'kcp' and proj.compiled or proj.method == 'kc'
+                                 and getattr(proj, '_kc_kernel', None) is not None) \
                 and isinstance(pipe._estimator, NewmarkPath) \
                 and getattr(pipe, 'labeller', None) is None:
             path = cls(pipe)
@@ -163,6 +169,17 @@ class FramePath:
             self._places = np.array([cache[k] for k in keys], bool).reshape(len(keys), self.n)
             self._n_placed = len(keys)
         return self._seens, self._places, self._n_placed
+
+    def _kc_tables(self):
+        """KC's free coordinates (`KcProjector._kc`: once its first frame has found them)."""
+        u = self.projector._kc_free
+        hit = self.projector._free_cache.get(np.ones(len(u), bool).tobytes())
+        if hit is None:
+            return False
+        self._kc_free[:] = False
+        self._kc_free[u] = hit
+        self._no_patterns = np.zeros((0, self.n), bool)
+        return True
 
     def _unconverged(self):
         """
@@ -205,12 +222,19 @@ class FramePath:
         if track.free is not None:
             self._free[:] = track.free
         ang = fb._angle_ref if self.n_angles else self._no_angles
-        patterns, frees, n_cached = self._tables()
+        if self.kc:
+            if not self._kc_tables():
+                self.declined['state'] += 1
+                return 0
+            patterns, frees, n_cached = self._no_patterns, self._no_patterns, 0
+        else:
+            patterns, frees, n_cached = self._tables()
         seens, places, n_seens = self._placed(track.placed)
         unconverged, n_unconverged = self._unconverged()
         done, why = fk.run_frames(
             T, M, k0, r0, sm.q, sm.v, sm.a, sm._count, track.q, track.qd, track.qdd, ang,
-            doubt, times, flags, fc, self.ic, *self.consts, patterns, frees, n_cached,
+            doubt, times, flags, fc, self.ic, *self.consts, self._kc_free, patterns, frees,
+            n_cached,
             seens, places, n_seens, unconverged, n_unconverged, self._free, self._zero,
             rows.t, rows.q, rows.qd, rows.qdd, rows.p, rows.pv, rows.pa, rows.res, rows.status)
         if why:

@@ -176,6 +176,26 @@ def test_chain40_batch_is_push_frame_by_frame():
     check_batch(chain_model(), load_params(None, {}), t, m, 0.8)
 
 
+@pytest.mark.parametrize('threshold', [0.0, 0.05])
+def test_kc_frames_go_the_compiled_way_as_push(fourbar, threshold):
+    # KC (drivers held, Newton for the rest) in the frame kernel: the same numbers, the
+    # outlier reweighting included (KC ignores the weights: the passes project the same)
+    model, t, m = fourbar
+    t, m = faulty(t, m)
+    m[50, 1] += 3.0                  # a spike for the reweighting
+    params = load_params(None, {'method': 'kc', 'outliers.threshold': threshold})
+    pipe = check_batch(model, params, t, m, 0.7)
+    assert FramePath.of(pipe).kc
+
+
+def test_kc_chain_batch_is_push_frame_by_frame():
+    # KC leaves coordinates of the chain undetermined (its joint angles drive it, not its
+    # markers) and every frame reseats them from the markers' guess: the Python way.
+    t, m = chain_trial(duration=0.3, rate=100.0, noise=0.002)
+    pipe = check_batch(chain_model(), load_params(None, {'method': 'kc'}), t, m, 0.0)
+    assert FramePath.of(pipe).declined['track_free'] > 0.5 * len(t)
+
+
 def test_frames_after_an_unseen_body_go_the_compiled_way_as_push():
     # The last body of the chain unseen for 30 frames: its points are undetermined (held)
     # and the frames after the first of them are ordinary until its markers come back
