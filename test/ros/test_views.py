@@ -1,10 +1,10 @@
 """
 Tests of kc_ros.ros.views (skeleton, body poses, joint states and accelerations), of the
 shipped RViz and Foxglove configurations, of ``kc_bag process`` writing the views, and of
-the live node publishing them (ROS_DOMAIN_ID 130-149, one per node process).
+the live node publishing them (a ROS_DOMAIN_ID of the block `test_node.new_domain`
+reserves, one per node process).
 """
 
-import itertools
 import json
 import os
 from pathlib import Path
@@ -41,7 +41,6 @@ CONFIG = ROOT / 'config'
 FOURBAR = CONFIG / 'fourbar.yaml'
 GAIT = CONFIG / 'gait2392_lower_calibrated.yaml'
 HEADER = Header(stamp=stamp_from_ns(1_700_000_000 * 10**9), frame_id='world')
-_DOMAINS = itertools.count(130 + os.getpid() % 10)   # 130-149
 NODE_TOPICS = {t.lstrip('/') for t in OUTPUT_TOPICS} | {INPUT_TOPIC.lstrip('/')}
 
 
@@ -263,7 +262,8 @@ def test_process_writes_the_views(tmp_path):
 
 # -- the live node -------------------------------------------------------------------------
 def test_node_publishes_the_views_with_their_types(tmp_path):
-    domain = next(_DOMAINS)
+    from test_node import new_domain    # the locked block of the node tests (100-199)
+    domain = new_domain()
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                PYTHONPATH=os.pathsep.join(p for p in (str(ROOT), os.environ.get('PYTHONPATH'))
                                           if p))
