@@ -462,8 +462,7 @@ def run_frames(T, M, k0, r0, sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful
         why = _frame(T[k], M[k], sq, sv, sa, count, tq, tqd, tqdd, ang_ref, doubtful, times,
                      flags, fc, ic, weights, reach, fixed, pairs, L2, angp, const, rowptr,
                      cols, ws, kcd, kcu, kc_free, patterns, frees, n_cached, seens, places,
-                     n_seens,
-                     unconverged, n_unconverged, free_out, zero_out, OQ[r], OQD[r],
+                     n_seens, unconverged, n_unconverged, free_out, zero_out, OQ[r], OQD[r],
                      OQDD[r], OP[r], OPV[r], OPA[r], ORES[r], OST[r])
         if why:
             return k - k0, why

@@ -1,21 +1,20 @@
 """
-The compiled way of a `kc_ros.core.pipeline.Pipeline`'s ordinary frames (kcp, lag 0).
+The compiled way of a `kc_ros.core.pipeline.Pipeline`'s ordinary frames (kcp or kc, lag 0).
 
 An ordinary frame is one that `kc_ros.core.frame_kernels.run_frames` can take: the
-method kcp with its compiled kernel, the Newmark path (``smoother.lag_frames`` 0, no
-'auto' value left to choose), no per-marker weights; and a frame of a stream already
+method kcp or kc with its compiled kernel, the Newmark path (``smoother.lag_frames`` 0,
+no 'auto' value left to choose), no per-marker weights; and a frame of a stream already
 going (not its first, no restart after a gap), all of whose markers are plausible, whose
 warm start is the last output (not replaced; no point left undetermined by the last
 frame placed again by this one's markers, with a pattern of seen markers already met),
-whose projection converges at once (no ``_kcp_determined`` fallback) and after
-each reweighting pass of ``outliers.threshold`` (no marker distance at one of its
-decisions), with a pattern of unmeasured coordinates already met (its undetermined
+whose projection converges at once (no `kc_ros.core.held.project_determined` fallback)
+and after each reweighting pass of ``outliers.threshold`` (no marker distance at one of
+its decisions), with a pattern of unmeasured coordinates already met (its undetermined
 coordinates cached) and a healthy state after it. Every other frame goes the
 Python way (`Pipeline.push`), on the same state: the state arrays are those of the
 pipeline's objects (`NewmarkSmoother`, `Track`, `FrameBuilder`, `NewmarkPath`), which the
 kernel updates in place, and the kernel tells a frame that is not ordinary before changing
-anything. The results are the same either way (test/core/test_compiled_path.py).
-"""
+anything. The results are the same either way (test/core/test_compiled_path.py)."""
 
 import numpy as np
 
@@ -27,6 +26,12 @@ from kc_ros.core.kcp_kernel import jacobian_pattern
 from kc_ros.core.kc_projector import _REGULAR_TOL
 from kc_ros.core.kcp_solve import workspace
 from kc_ros.core.projector import _EPS_WEIGHT
+
+
+def _rows(patterns, width):
+    """Boolean patterns (arrays, or their ``tobytes()``) as the rows of a (k, width) array."""
+    return np.array([np.frombuffer(p, bool) if isinstance(p, bytes) else p for p in patterns],
+                    bool).reshape(len(patterns), width)
 
 
 class Rows:
@@ -121,6 +126,7 @@ class FramePath:
                        const, *pattern, workspace(self.n, *pattern),
                        np.asarray(proj._drivers, np.int64), np.asarray(proj._kc_free, np.int64))
         self._kc_free = np.zeros(self.n, bool)
+        self._no_patterns = np.zeros((0, self.n), bool)    # kc: no weight-0 patterns
         self._cached = self._n_placed = self._unconverged_version = -1
         self._doubt = np.zeros(self.n, bool)
         self._free = np.zeros(self.n, bool)
@@ -152,22 +158,17 @@ class FramePath:
         """The projector's cache of undetermined coordinates as arrays (when it grew)."""
         cache = self.projector._free_cache
         if len(cache) != self._cached:
-            keys = list(cache)
-            self._patterns = np.array([np.frombuffer(k, bool) for k in keys],
-                                      bool).reshape(len(keys), self.n)
-            self._frees = np.array([cache[k] for k in keys], bool).reshape(len(keys), self.n)
-            self._cached = len(keys)
+            self._patterns = _rows(list(cache), self.n)
+            self._frees = _rows(list(cache.values()), self.n)
+            self._cached = len(cache)
         return self._patterns, self._frees, self._cached
 
     def _placed(self, cache):
         """The track's placed coordinates by seen pattern as arrays (when it grew)."""
         if len(cache) != self._n_placed:
-            keys = list(cache)
-            nm = self.model.n_markers
-            self._seens = np.array([np.frombuffer(k, bool) for k in keys],
-                                   bool).reshape(len(keys), nm)
-            self._places = np.array([cache[k] for k in keys], bool).reshape(len(keys), self.n)
-            self._n_placed = len(keys)
+            self._seens = _rows(list(cache), self.model.n_markers)
+            self._places = _rows(list(cache.values()), self.n)
+            self._n_placed = len(cache)
         return self._seens, self._places, self._n_placed
 
     def _kc_tables(self):
@@ -178,7 +179,6 @@ class FramePath:
             return False
         self._kc_free[:] = False
         self._kc_free[u] = hit
-        self._no_patterns = np.zeros((0, self.n), bool)
         return True
 
     def _unconverged(self):
@@ -190,9 +190,7 @@ class FramePath:
         """
         proj = self.projector
         if proj.unconverged_version != self._unconverged_version:
-            keys = list(proj.unconverged)
-            self._unconverged_rows = np.array([np.frombuffer(k, bool) for k in keys],
-                                              bool).reshape(len(keys), self.n)
+            self._unconverged_rows = _rows(list(proj.unconverged), self.n)
             self._unconverged_version = proj.unconverged_version
         return self._unconverged_rows, len(self._unconverged_rows)
 
@@ -234,9 +232,9 @@ class FramePath:
         done, why = fk.run_frames(
             T, M, k0, r0, sm.q, sm.v, sm.a, sm._count, track.q, track.qd, track.qdd, ang,
             doubt, times, flags, fc, self.ic, *self.consts, self._kc_free, patterns, frees,
-            n_cached,
-            seens, places, n_seens, unconverged, n_unconverged, self._free, self._zero,
-            rows.t, rows.q, rows.qd, rows.qdd, rows.p, rows.pv, rows.pa, rows.res, rows.status)
+            n_cached, seens, places, n_seens, unconverged, n_unconverged, self._free,
+            self._zero, rows.t, rows.q, rows.qd, rows.qdd, rows.p, rows.pv, rows.pa, rows.res,
+            rows.status)
         if why:
             self.declined[fk.NOT_ORDINARY[why]] += 1
             if fk.NOT_ORDINARY[why] == 'full_failed':

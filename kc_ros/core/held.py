@@ -55,9 +55,9 @@ def weakly_held(body_rows, unmeasured, dimension):
     return in_body & ~known
 
 
-def project_determined(projector, proj, q_star, qd_star, qdd_star, weights, q_start):
+def project_determined(projector, q_star, qd_star, qdd_star, weights, q_start):
     """
-    A frame that did not converge, projected again without its undetermined points.
+    A frame projected without its undetermined points (where the full projection fails).
 
     ``projector``: the frame's `kc_ros.core.projector.Projector`.
 
@@ -67,14 +67,14 @@ def project_determined(projector, proj, q_star, qd_star, qdd_star, weights, q_st
     projection, dragging their garbage start along directions of tiny damping, can
     wander or break down. Here the distances that touch such a point are left out:
     the determined part is projected alone (the undetermined points stay put, free)
-    and converges as a frame that sees only it would. Kept when it converges (else
-    ``proj``, which may be None).
+    and converges as a frame that sees only it would. The projection where it converges,
+    else None.
     """
     w = np.asarray(weights, float)
     q0 = np.asarray(q_star if q_start is None else q_start, float)
     zero = w <= 0.0
     if not zero.any() or not np.isfinite(q0).all():
-        return proj
+        return None
     free = projector._free(projector.cons.evaluate(q0)[1], zero)
     dim, n_pts = projector.cons.dimension, projector.cons.n_points
     free_pts = free[:n_pts * dim].reshape(n_pts, dim).any(axis=1)
@@ -86,11 +86,11 @@ def project_determined(projector, proj, q_star, qd_star, qdd_star, weights, q_st
         inner = idx < n_pts
         touches[inner] |= free_pts[idx[inner]]
     if not touches.any():
-        return proj
+        return None
     sub = sub_projector(projector, ~touches)
     again = sub._kcp(q_star, qd_star, qdd_star, w, q0, None)
     if not again.converged:
-        return proj
+        return None
     lam = np.zeros(projector.cons.n_constraints)
     keep = np.concatenate((~touches, np.ones(projector.cons.n_angles, bool)))
     lam[keep] = again.multipliers

@@ -168,7 +168,7 @@ class Projector:
         key = zero.tobytes() if zero.any() else None
         first = key in self.unconverged   # the last full projection of it failed
         if first:
-            again = self._kcp_determined(None, q_star, qd_star, qdd_star, weights, q_start)
+            again = project_determined(self, q_star, qd_star, qdd_star, weights, q_start)
             if again is not None:
                 return again
             self._note_unconverged(key, False)      # nor did its determined part converge
@@ -177,8 +177,8 @@ class Projector:
             if key is not None:
                 self._note_unconverged(key, False)
             return proj
-        again = None if first else self._kcp_determined(None, q_star, qd_star, qdd_star,
-                                                        weights, q_start)
+        again = None if first else project_determined(self, q_star, qd_star, qdd_star,
+                                                      weights, q_start)
         if again is None:
             return proj
         self._note_unconverged(key, True)
@@ -202,10 +202,6 @@ class Projector:
         elif known and not failed:
             del self.unconverged[key]
             self.unconverged_version += 1
-
-    def _kcp_determined(self, proj, q_star, qd_star, qdd_star, weights, q_start):
-        """`kc_ros.core.held.project_determined` (its undetermined points left out)."""
-        return project_determined(self, proj, q_star, qd_star, qdd_star, weights, q_start)
 
     # -- KCP ----------------------------------------------------------------------------
     def _kcp(self, q_star, qd_star, qdd_star, weights, q_start, lam):

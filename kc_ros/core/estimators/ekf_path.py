@@ -220,15 +220,14 @@ class EkfPath(LaggedEstimator):
         # Started from the last frame's projection of its markers alone (the filter's own
         # points, a joint centre centimetres off, lead it to a far minimum or none), else
         # from this frame's first guess.
-        last = None if frame.restart else self._alone
-        for start in ((last, None) if last is not None else (None,)):
-            if start is None:
-                start = self.track.first_guess(frame)
-            q_in = np.where(frame.measured, frame.q_star, start)
-            zeros = np.zeros_like(q_in)
+        zeros = np.zeros(self.model.n_coords)
+        proj = None
+        if not frame.restart and self._alone is not None:
+            q_in = np.where(frame.measured, frame.q_star, self._alone)
             proj = self.projector.project(q_in, zeros, zeros, frame.w, q_start=q_in)
-            if proj.converged:
-                break
+        if proj is None or not proj.converged:
+            q_in = np.where(frame.measured, frame.q_star, self.track.first_guess(frame))
+            proj = self.projector.project(q_in, zeros, zeros, frame.w, q_start=q_in)
         self._alone = proj.q.copy() if proj.converged else None
         if not np.isfinite(proj.q).all():
             return None
