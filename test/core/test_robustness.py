@@ -256,3 +256,23 @@ def test_the_c3d_walk_starting_on_one_marker():
     for field in ('q', 'qd'):
         a, b = getattr(walk, field)[-m:][after:], getattr(there, field)[after:]
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.nanmax(np.abs(b)))
+
+
+def test_a_frame_the_warm_start_misleads_is_projected_from_its_markers():
+    """
+    A heavily corrupted open chain (a member of the generated family: 8.8 % noise on a
+    0.58 m thigh) where the last output, advanced, leads some frames' projections to no
+    assembly (a residual of 0.59 m^2 in one, its velocities then 4e8 m/s): from the
+    frame's own first guess they converge, as a new stream started there would.
+    """
+    from kc_ros.studies.family import family
+    member = [m for m in family(24, 1) if m.label.startswith('#19 ')][0]
+    trial = member.trial()
+    pipe = Pipeline(trial.model, params(smoother__cutoff_hz=0.7, smoother__damping=1.0))
+    out = pipe.run(trial.t, trial.markers)
+    assert len(out.t) == len(trial.t)
+    # measured: 4 of 2193 frames unconverged (49 without the second start), the
+    # largest velocity 36 m/s against the truth's 7.9 (4.3e8 without)
+    assert np.mean(out.converged) > 0.99
+    assert np.abs(out.qd).max() < 20 * np.abs(trial.qd).max()
+    assert pipe.warm_starts_replaced >= 10

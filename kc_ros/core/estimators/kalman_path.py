@@ -129,7 +129,8 @@ class KalmanPath(LaggedEstimator):
         q_start = self.track.warm_start(frame)
         measured = frame.measured.copy()
         q_in = np.where(measured, zs, q_start)
-        q, qd, qdd, proj, weights = self.projection.project(frame, q_in, zds, zdds, measured)
+        q, qd, qdd, proj, weights = self.projection.project(frame, q_in, zds, zdds, measured,
+                                                            self.track)
         if self.projection.method == 'raw':
             self.track.store(frame.t, np.where(measured, q, q_in),
                              np.where(measured, qd, 0.0), np.where(measured, qdd, 0.0))

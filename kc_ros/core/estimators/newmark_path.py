@@ -71,7 +71,7 @@ class NewmarkPath(Estimator):
             smoother._count[:] = kept  # the only state changed before step raises
             raise FrameError(str(exc), 'smoother') from None
         q, qd, qdd, proj, weights = self.projection.project(frame, q_in, v.copy(), a.copy(),
-                                                            measured)
+                                                            measured, track)
         if self.projection.method == 'raw':
             keep_q = np.where(measured, q, q_in)
             smoother.set_state(~measured, keep_q, qd, qdd)

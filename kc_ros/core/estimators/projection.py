@@ -49,12 +49,34 @@ class FrameProjection:
         """The projector's method: 'kcp', 'kc' or 'raw'."""
         return self.projector.method
 
-    def project(self, frame, q_in, v, a, measured):
+    def project(self, frame, q_in, v, a, measured, track=None):
         """
         Project (and reweight outliers); return q, qd, qdd, the projection, the weights.
 
-        ``measured`` loses the markers rejected in this frame (changed in place).
+        ``measured`` loses the markers rejected in this frame (changed in place). With
+        ``track`` (the stream's `Track`), a frame that does not converge from ``q_in`` (the
+        warm start: the last output, advanced) is projected again from the frame's own
+        first guess (`Track.first_guess`), as a new stream would start it, and that
+        projection is taken where it converges (counted in ``track.replaced``): a noisy
+        frame that the warm start leads to a far minimum (a knee folding the wrong way)
+        does not come out with velocities of 1e8 m/s.
         """
+        out = self._project(frame, q_in, v, a, measured.copy())
+        if out[3].converged or track is None or self.projector.method == 'raw':
+            measured[:] = out[5]
+            return out[:5]
+        start = np.where(frame.measured, q_in, track.first_guess(frame))
+        if np.array_equal(start, q_in, equal_nan=True):
+            measured[:] = out[5]
+            return out[:5]
+        again = self._project(frame, start, v, a, measured.copy())
+        if again[3].converged:
+            track.replaced += 1
+            out = again
+        measured[:] = out[5]
+        return out[:5]
+
+    def _project(self, frame, q_in, v, a, measured):
         w, weights = frame.w, frame.weights
         try:
             proj = self.projector.project(q_in if self.projector.method != 'raw' else
@@ -79,7 +101,7 @@ class FrameProjection:
             # and carry the unprojected frame, so that the next frame starts sanely.
             q, qd, qdd = q_in.copy(), v.copy(), a.copy()
             proj = replace(proj, q=q, qd=qd, qdd=qdd, converged=False, free=~measured)
-        return q, qd, qdd, proj, weights
+        return q, qd, qdd, proj, weights, measured
 
     def reweight(self, proj, X, seen, q_in, v, a, w):
         """
