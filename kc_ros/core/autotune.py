@@ -29,7 +29,8 @@ assume what does not hold (white noise, so that the markers ahead and the innova
 independent of the estimate: a filter that follows a sinusoid predicts it well), and fall
 back to a conservative choice instead, reported as ``fallback`` with the reason: the paper's
 Newmark pair (`FALLBACK_NEWMARK`, as a cut-off and damping at its 100 Hz) for the smoother
-when its output predicts the markers closer than the corruption's size. For the EKF no safe
+when its output predicts the markers closer than the corruption's size or when the prior
+predicts them nearly as well as the corruption allows (`PRIOR_PREDICTS`). For the EKF no safe
 prior was found on the family (a fixed cut-off lags a fast motion so much that the EKF
 leaves it; the smoothest cut-off near the best likelihood did the same): the likelihood
 choice is kept and ``fallback`` says it is not safe.
@@ -73,6 +74,12 @@ MIN_CONSTRAINT_SAMPLES = 20
 # The smoother's prior when no data-driven choice is safe: the paper's (gamma, beta) at its
 # step size (2.57 Hz, damping 0.24).
 FALLBACK_NEWMARK = (3.5, 40.0, 0.01)
+# Under a coloured corruption the smoother keeps that prior where it predicts the markers
+# within this multiple of the corruption's variance (dimension x constraint level^2). On
+# the family (bench/auto_family.py, seeds 0-2) the members whose 'auto' choice missed 1.1x
+# the paper's error had the prior at 1.2-7.0 of it, those where the choice gained most at
+# 9.8 and above.
+PRIOR_PREDICTS = 8.0
 
 
 def _marker_columns(model, held):
@@ -173,10 +180,19 @@ def choose(model, params, auto, held, make_pipeline):
                               if params['method'] == 'ekf' else "the paper's Newmark pair"))
     noise = max(noise, NOISE_FLOOR * model.length_scale)
     if 'smoother.cutoff_hz' in auto:
-        fc, damping, out['prediction_error'] = _best_prediction(held, h, make_pipeline)
-        # Markers predicted closer than the corruption's own size: the output follows it.
-        if coloured and out['prediction_error'] < model.dimension * (COLOURED_RATIO * level) ** 2:
-            fc, damping = (float(x) for x in cutoff_from_newmark(*FALLBACK_NEWMARK))
+        fc, damping, out['prediction_error'], score = _best_prediction(held, h, make_pipeline)
+        if coloured:
+            # The cross-validation's choice is not safe: a filter that follows a sinusoid
+            # predicts it well. The prior is kept where the output predicts the markers
+            # closer than the corruption's own size (it follows the corruption), and where
+            # the prior itself predicts them within PRIOR_PREDICTS of the corruption's
+            # variance (its lag costs little against what the corruption costs).
+            prior = tuple(float(x) for x in cutoff_from_newmark(*FALLBACK_NEWMARK))
+            out['prior_prediction_error'] = score(*prior)
+            variance = model.dimension * level ** 2
+        if coloured and (out['prediction_error'] < COLOURED_RATIO ** 2 * variance
+                         or out['prior_prediction_error'] < PRIOR_PREDICTS * variance):
+            fc, damping = prior
         elif coloured and params['method'] != 'ekf' and 'kalman.process_noise' not in auto:
             del out['fallback']
         gamma, beta = newmark_from_cutoff(fc, damping, h)
@@ -268,13 +284,13 @@ def _best_prediction(held, h, make_pipeline):
     # Coarse to fine: every cut-off at the highest damping, then every damping at the best
     # cut-off and its two neighbours (22 runs where the full grid has 42).
     if not cutoffs:
-        return 6.0, 0.707, np.inf
+        return 6.0, 0.707, np.inf, score
     first = min(range(len(cutoffs)), key=lambda i: score(cutoffs[i], SMOOTHER_DAMPINGS[-1]))
     for i in range(max(first - 1, 0), min(first + 2, len(cutoffs))):
         for damping in SMOOTHER_DAMPINGS:
             score(cutoffs[i], damping)
     (fc, damping), best = min(scores.items(), key=lambda kv: kv[1])
-    return fc, damping, best
+    return fc, damping, best, score
 
 
 def _max_likelihood(held, h, noise, given_sd, given_jerk, make_pipeline):

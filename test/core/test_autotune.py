@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from kc_ros.core.autotune import chosen_parameters
+from kc_ros.core.autotune import chosen_parameters, PRIOR_PREDICTS
 from kc_ros.core.ekf import _BURN_IN
 from kc_ros.core.errors import ParamError
 from kc_ros.core.model import load_model
@@ -85,17 +85,28 @@ def test_cutoff_auto_is_near_the_grid_oracle(fourbar, pattern):
     from kc_ros.studies.comparison import _scores, grid_oracle, PAPER
     truth, markers = make_fourbar_trial(pattern, 0)
     m = planar(markers)
-    auto = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'})).run(truth.t, m)
+    pipe = Pipeline(fourbar, params({'smoother.cutoff_hz': 'auto'}))
+    auto = pipe.run(truth.t, m)
     paper = Pipeline(fourbar, params(PAPER)).run(truth.t, m)
     states = (truth.q, truth.qd, truth.qdd)
     got = _scores(states, (auto.q, auto.qd, auto.qdd), truth.t)
     ref = _scores(states, (paper.q, paper.qd, paper.qdd), truth.t)
-    best = grid_oracle(fourbar, truth, m)          # the same grid, searched with the truth
     # measured (qd, qdd, seed 0): gaussian 14.09/52.87 (the oracle's own choice, 1 Hz and
-    # damping 1, on both), sinusoidal 10.06/42.21 (oracle 10.06/40.73), nonstationary
-    # 2.95/19.95 (oracle 2.85/18.97)
+    # damping 1, on both), nonstationary 2.95/19.95 (oracle 2.85/18.97); sinusoidal: a
+    # coloured corruption that the paper's pair predicts within PRIOR_PREDICTS of its
+    # variance, so the prior is kept (the cross-validation's 30 Hz, 10.06/42.21, was the
+    # oracle's here, but in the generated family the same signs came with 1.1-6x the
+    # paper's error)
     for i in (1, 2):
         assert got[i] <= 1.1 * ref[i], (i, got[i], ref[i])
+    if pattern == 'sinusoidal':
+        assert "the paper's Newmark pair" in pipe.tuned['fallback']
+        assert pipe.tuned['prior_prediction_error'] < PRIOR_PREDICTS * 2 * \
+            pipe.tuned['constraint_noise'] ** 2
+        return
+    assert 'fallback' not in pipe.tuned
+    best = grid_oracle(fourbar, truth, m)          # the same grid, searched with the truth
+    for i in (1, 2):
         assert got[i] <= 1.15 * best[i][0], (i, got[i], best[i][:3])
 
 
