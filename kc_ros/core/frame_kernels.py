@@ -150,7 +150,7 @@ def _project(q_in, v, a, w, q_start, fc, ic, pairs, L2, angp, const, rowptr, col
             ok, r, vr, ar, it, conv = kcp_fast(
                 q_in, v, a, w, q_start, fc[F_ALPHA], fc[F_DQ_TOL], fc[F_PHI_TOL],
                 ic[I_MAX_IT], ic[I_REFINE], fc[F_EPS], ic[I_DIM], ic[I_N_PTS], pairs, L2,
-                angp, const, rowptr, cols, ws, q, qd, qdd)
+                angp, const, rowptr, cols, ws, q, qd, qdd, np.zeros(rowptr.size - 1))
     except Exception:
         return 7
     if not ok:

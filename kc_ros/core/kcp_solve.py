@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit
 
 from kc_ros.core._kernels import _add_distance_hessian as _hessian, _merit
-from kc_ros.core.kcp_kernel import angle_values, convective, evaluate
+from kc_ros.core.kcp_kernel import angle_values, convective, evaluate, jacobian_pattern
 
 
 def workspace(n, rowptr, cols):
@@ -237,9 +237,9 @@ def _max_abs(x):
 @njit(cache=True)
 def kcp_fast(q_star, qd_star, qdd_star, w, q_start, alpha, dq_tol, phi_tol, max_iterations,
              refinements, eps_weight, dim, n_pts, pairs, L2, angp, const, rowptr, cols, ws,
-             q, qd, qdd):
+             q, qd, qdd, lam):
     """
-    `_kernels.kcp` from zero multipliers into q, qd, qdd.
+    `_kernels.kcp` into q, qd, qdd and lam (in: the start multipliers, out: the last).
 
     Returns (ok, residual, velocity residual, acceleration residual, iterations,
     converged); not ok where `_kernels.kcp` raises (a matrix not positive definite).
@@ -261,7 +261,6 @@ def kcp_fast(q_star, qd_star, qdd_star, w, q_start, alpha, dq_tol, phi_tol, max_
     for j in range(na):
         dep[j] = w[n - na + j] <= 0.0
     q[:] = q_start
-    lam = np.zeros(m)
     phi, phi_try, t, ang = np.zeros(m), np.zeros(m), np.empty(m), np.empty(na)
     rhs, dq, q_try = np.empty(n), np.empty(n), np.empty(n)
     _set_dependent(q, dim, n_pts, angp, const, dep, ang)
@@ -339,3 +338,36 @@ def kcp_fast(q_star, qd_star, qdd_star, w, q_start, alpha, dq_tol, phi_tol, max_
     acc = Jfull @ qdd + conv
     ares = math.sqrt(np.sum(acc * acc))
     return True, res, vres, ares, iterations, converged
+
+
+class SparseKcp:
+    """
+    `_kernels.kcp` by the nonzeros: the same arguments, the same results (to the bit).
+
+    The Jacobian pattern and the work arrays are made once per constraint set (the
+    ``pairs`` array of a projector's kernel arguments: a projector and each of its
+    sub-projectors have their own).
+    """
+
+    def __init__(self):
+        self._work = {}
+
+    def __call__(self, q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol,
+                 max_iterations, refinements, eps_weight, dim, n_pts, pairs, L2, angp, const):
+        n = q_star.size
+        work = self._work.get(id(pairs))
+        if work is None or work[0] is not pairs or work[1] != n:
+            rowptr, cols = jacobian_pattern(n, dim, n_pts, pairs, angp)
+            work = (pairs, n, rowptr, cols, workspace(n, rowptr, cols))
+            if len(self._work) >= 64:
+                self._work.clear()
+            self._work[id(pairs)] = work
+        _, _, rowptr, cols, ws = work
+        q, qd, qdd, lam = np.empty(n), np.empty(n), np.empty(n), np.array(lam, float)
+        ok, res, vres, ares, it, conv = kcp_fast(
+            q_star, qd_star, qdd_star, w, q_start, alpha, dq_tol, phi_tol, max_iterations,
+            refinements, eps_weight, dim, n_pts, pairs, L2, angp, const, rowptr, cols, ws,
+            q, qd, qdd, lam)
+        if not ok:
+            raise np.linalg.LinAlgError('the normal matrix is not positive definite')
+        return q, qd, qdd, lam, ws[3].copy(), res, vres, ares, it, conv

@@ -414,12 +414,15 @@ def _wrap(x):
 
 
 def _compiled_kcp():
-    """The numba kernel of KCP, or None where numba is not installed."""
+    """
+    The numba kernel of KCP (`kc_ros.core.kcp_solve.SparseKcp`: `_kernels.kcp`'s numbers
+    by the nonzeros), or None where numba is not installed.
+    """
     try:
-        from kc_ros.core._kernels import kcp
+        from kc_ros.core.kcp_solve import SparseKcp
     except ImportError:
         return None
-    return kcp
+    return SparseKcp()
 
 
 def angle_function(model, compiled=True):

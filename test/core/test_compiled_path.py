@@ -311,7 +311,11 @@ def test_stream_batch_is_the_per_frame_loop(fourbar):
 
 
 def test_the_sparse_kcp_kernel_is_the_dense_one(fourbar):
-    """kcp_fast gives _kernels.kcp's numbers on the frames of streams with occlusions."""
+    """
+    kcp_fast gives _kernels.kcp's numbers on the frames of streams with occlusions, alone
+    and as the projector's kernel (`SparseKcp`).
+    """
+    from kc_ros.core._kernels import kcp as dense
     from kc_ros.core.kcp_kernel import jacobian_pattern
     from kc_ros.core.kcp_solve import kcp_fast, workspace
     model, t, m = fourbar
@@ -335,12 +339,14 @@ def test_the_sparse_kcp_kernel_is_the_dense_one(fourbar):
         ws = workspace(n, *pattern)
         zero_weight = 0
         for a in calls:
-            want = kernel(*a)
-            q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
-            ok, *got = kcp_fast(*a[:5], *a[6:], *pattern, ws, q, qd, qdd)
+            want = dense(*a)
+            q, qd, qdd, lam = np.empty(n), np.empty(n), np.empty(n), np.array(a[5])
+            ok, *got = kcp_fast(*a[:5], *a[6:], *pattern, ws, q, qd, qdd, lam)
             assert ok
-            for x, y in zip((q, qd, qdd), want[:3]):
+            for x, y in zip((q, qd, qdd, lam), want[:4]):
                 np.testing.assert_array_equal(x, y)
             assert got == [want[5], want[6], want[7], want[8], want[9]]
+            for x, y in zip(kernel(*a), want):
+                np.testing.assert_array_equal(x, y)
             zero_weight += bool((a[3][:model.n_markers * model.dimension] <= 0).any())
         assert zero_weight >= 2    # frames with occluded markers among them
