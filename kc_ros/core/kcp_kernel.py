@@ -93,12 +93,31 @@ def evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, want_j
             for e in range(rowptr[r], rowptr[r + 1]):
                 J[r, cols[e]] = 0.0
     for k in range(nd):
-        d = _sub(_p(q, const, pairs[k, 0], dim, n_pts), _p(q, const, pairs[k, 1], dim, n_pts))
-        phi[k] = _dot(d, d) - L2[k]
+        # _p, _sub, _dot and _grad written out: called (inlined or not) in this loop they
+        # cost ~25 ns each (the arrays' reference counts), 20x the arithmetic
+        a, b = pairs[k, 0], pairs[k, 1]
+        if a < n_pts:
+            x0, x1, x2 = q[a * dim], q[a * dim + 1], (q[a * dim + 2] if dim == 3 else 0.0)
+        else:
+            x0, x1, x2 = const[a - n_pts, 0], const[a - n_pts, 1], const[a - n_pts, 2]
+        if b < n_pts:
+            y0, y1, y2 = q[b * dim], q[b * dim + 1], (q[b * dim + 2] if dim == 3 else 0.0)
+        else:
+            y0, y1, y2 = const[b - n_pts, 0], const[b - n_pts, 1], const[b - n_pts, 2]
+        d0, d1, d2 = x0 - y0, x1 - y1, x2 - y2
+        phi[k] = d0 * d0 + d1 * d1 + d2 * d2 - L2[k]
         if want_jac:
-            g0, g1, g2 = d[0] * 2.0, d[1] * 2.0, d[2] * 2.0
-            _grad(J, k, pairs[k, 0], g0, g1, g2, 1.0, dim, n_pts)
-            _grad(J, k, pairs[k, 1], g0, g1, g2, -1.0, dim, n_pts)
+            g0, g1, g2 = d0 * 2.0, d1 * 2.0, d2 * 2.0
+            if a < n_pts:
+                J[k, a * dim] += g0
+                J[k, a * dim + 1] += g1
+                if dim == 3:
+                    J[k, a * dim + 2] += g2
+            if b < n_pts:
+                J[k, b * dim] += -g0
+                J[k, b * dim + 1] += -g1
+                if dim == 3:
+                    J[k, b * dim + 2] += -g2
     for j in range(na):
         row = nd + j
         u = _sub(_p(q, const, angp[j, 1], dim, n_pts), _p(q, const, angp[j, 0], dim, n_pts))
