@@ -124,9 +124,12 @@ def test_two_subjects_through_ros2_launch(tmp_path):
 def get_parameters(side, node, names, timeout=10.0):
     client = side.node.create_client(GetParameters, f'{node}/get_parameters')
     assert side.spin_until(client.service_is_ready, timeout), f'{node}: no parameter service'
-    future = client.call_async(GetParameters.Request(names=names))
-    assert side.spin_until(future.done, timeout), f'{node}: no answer'
-    return [v.string_value for v in future.result().values]
+    for _ in range(3):     # unanswered (the response topic not matched yet): ask again
+        future = client.call_async(GetParameters.Request(names=names))
+        if side.spin_until(future.done, timeout):
+            return [v.string_value for v in future.result().values]
+        client.remove_pending_request(future)
+    raise AssertionError(f'{node}: no answer to 3 requests')
 
 
 # -- the argument handling, without a graph ------------------------------------------------

@@ -270,7 +270,15 @@ class Graph:
                 return counted()
         raise AssertionError(f'{key} did not increase within {timeout} s')
 
-    def call(self, client, request, timeout=10.0):
+    def call(self, client, request, timeout=10.0, attempts=3):
+        # A ready service has matched our requests, not yet always our side of its
+        # responses (DDS discovers the two topics apart): unanswered, the request is sent
+        # again.
+        for _ in range(attempts - 1):
+            future = client.call_async(request)
+            if self.spin_until(future.done, timeout, client.srv_name, fail=False):
+                return future.result()
+            client.remove_pending_request(future)
         future = client.call_async(request)
         self.spin_until(future.done, timeout, f'{client.srv_name}')
         return future.result()

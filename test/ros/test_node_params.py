@@ -37,19 +37,29 @@ class Side:
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
 
-    def wait_for(self, condition, what, timeout=30.0):
+    def wait_for(self, condition, what, timeout=30.0, fail=True):
         deadline = time.monotonic() + timeout
         while not condition():
             if time.monotonic() > deadline:
+                if not fail:
+                    return False
                 raise AssertionError(f'timed out after {timeout} s waiting for {what}')
             self.executor.spin_once(timeout_sec=0.05)
+        return True
 
-    def get(self, node_name, names):
+    def get(self, node_name, names, attempts=4):
         client = self.node.create_client(GetParameters, f'{node_name}/get_parameters')
         self.wait_for(client.service_is_ready, f'{node_name}/get_parameters')
-        future = client.call_async(GetParameters.Request(names=names))
-        self.wait_for(future.done, 'get_parameters')
-        return [parameter_value_to_python(v) for v in future.result().values]
+        # A ready service has matched our requests, not yet always our side of its
+        # responses (DDS discovers the two topics apart): a request answered into the void
+        # is sent again, as a client that waits for its answer would.
+        for _ in range(attempts):
+            future = client.call_async(GetParameters.Request(names=names))
+            if self.wait_for(future.done, 'get_parameters', timeout=10.0, fail=False):
+                return [parameter_value_to_python(v) for v in future.result().values]
+            client.remove_pending_request(future)
+        raise AssertionError(f'no answer from {node_name}/get_parameters in {attempts} '
+                             'requests of 10 s')
 
     def endpoints(self, topic, subscriptions):
         info = self.node.get_subscriptions_info_by_topic if subscriptions else \
