@@ -35,19 +35,23 @@ def jacobian_pattern(n, dim, n_pts, pairs, angp):
     return rowptr, np.array(cols, np.int64)
 
 
-@njit(cache=True, inline='always')
-def _p(q, const, i, dim, n_pts):
-    if i < n_pts:
-        return q[i * dim], q[i * dim + 1], (q[i * dim + 2] if dim == 3 else 0.0)
-    k = i - n_pts
-    return const[k, 0], const[k, 1], const[k, 2]
-
-
-@njit(cache=True, inline='always')
-def _v(qd, i, dim, n_pts):
-    if i < n_pts:
-        return qd[i * dim], qd[i * dim + 1], (qd[i * dim + 2] if dim == 3 else 0.0)
-    return 0.0, 0.0, 0.0
+@njit(cache=True)
+def _extended(q, const, dim, n_pts, rates):
+    """
+    The points of q (z = 0 in 2D), then the constant points (zero where ``rates``: the
+    velocities of `_v`), as a (n_pts + n_const, 3) array: the loops read their points
+    from it in line, without a helper call per point (a call that takes an array costs
+    ~25 ns in its reference counts, many times the arithmetic).
+    """
+    X = np.empty((n_pts + const.shape[0], 3))
+    for i in range(n_pts):
+        X[i, 0] = q[i * dim]
+        X[i, 1] = q[i * dim + 1]
+        X[i, 2] = q[i * dim + 2] if dim == 3 else 0.0
+    for k in range(const.shape[0]):
+        for c in range(3):
+            X[n_pts + k, c] = 0.0 if rates else const[k, c]
+    return X
 
 
 @njit(cache=True, inline='always')
@@ -63,15 +67,6 @@ def _cross(x, y):
 @njit(cache=True, inline='always')
 def _dot(x, y):
     return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
-
-
-@njit(cache=True, inline='always')
-def _grad(J, row, i, g0, g1, g2, sign, dim, n_pts):
-    if i < n_pts:
-        J[row, i * dim] += sign * g0
-        J[row, i * dim + 1] += sign * g1
-        if dim == 3:
-            J[row, i * dim + 2] += sign * g2
 
 
 @njit(cache=True, inline='always')
@@ -93,8 +88,8 @@ def evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, want_j
             for e in range(rowptr[r], rowptr[r + 1]):
                 J[r, cols[e]] = 0.0
     for k in range(nd):
-        # _p, _sub, _dot and _grad written out: called (inlined or not) in this loop they
-        # cost ~25 ns each (the arrays' reference counts), 20x the arithmetic
+        # the points and the gradient's entries read and written in line: a helper call
+        # that takes an array costs ~25 ns (its reference counts), 20x the arithmetic
         a, b = pairs[k, 0], pairs[k, 1]
         if a < n_pts:
             x0, x1, x2 = q[a * dim], q[a * dim + 1], (q[a * dim + 2] if dim == 3 else 0.0)
@@ -118,11 +113,14 @@ def evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, want_j
                 J[k, b * dim + 1] += -g1
                 if dim == 3:
                     J[k, b * dim + 2] += -g2
+    X = _extended(q, const, dim, n_pts, False) if na else const
     for j in range(na):
         row = nd + j
-        u = _sub(_p(q, const, angp[j, 1], dim, n_pts), _p(q, const, angp[j, 0], dim, n_pts))
-        r = _sub(_p(q, const, angp[j, 3], dim, n_pts), _p(q, const, angp[j, 2], dim, n_pts))
-        a = _sub(_p(q, const, angp[j, 5], dim, n_pts), _p(q, const, angp[j, 4], dim, n_pts))
+        i0, i1, i2, i3, i4, i5 = angp[j, 0], angp[j, 1], angp[j, 2], angp[j, 3], angp[j, 4], \
+            angp[j, 5]
+        u = (X[i1, 0] - X[i0, 0], X[i1, 1] - X[i0, 1], X[i1, 2] - X[i0, 2])
+        r = (X[i3, 0] - X[i2, 0], X[i3, 1] - X[i2, 1], X[i3, 2] - X[i2, 2])
+        a = (X[i5, 0] - X[i4, 0], X[i5, 1] - X[i4, 1], X[i5, 2] - X[i4, 2])
         theta = q[n - na + j]
         cs = math.cos(theta)
         sn = math.sin(theta)
@@ -137,32 +135,41 @@ def evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, want_j
         if not want_jac:
             continue
         t = _cross(a, r)
-        g0 = t[0] / nn * cs - (r[0] - ra / n2 * a[0]) * sn
-        g1 = t[1] / nn * cs - (r[1] - ra / n2 * a[1]) * sn
-        g2 = t[2] / nn * cs - (r[2] - ra / n2 * a[2]) * sn
-        _grad(J, row, angp[j, 1], g0, g1, g2, 1.0, dim, n_pts)
-        _grad(J, row, angp[j, 0], g0, g1, g2, -1.0, dim, n_pts)
+        gu = (t[0] / nn * cs - (r[0] - ra / n2 * a[0]) * sn,
+              t[1] / nn * cs - (r[1] - ra / n2 * a[1]) * sn,
+              t[2] / nn * cs - (r[2] - ra / n2 * a[2]) * sn)
         t = _cross(u, a)
-        g0 = t[0] / nn * cs - (u[0] - ua / n2 * a[0]) * sn
-        g1 = t[1] / nn * cs - (u[1] - ua / n2 * a[1]) * sn
-        g2 = t[2] / nn * cs - (u[2] - ua / n2 * a[2]) * sn
-        _grad(J, row, angp[j, 3], g0, g1, g2, 1.0, dim, n_pts)
-        _grad(J, row, angp[j, 2], g0, g1, g2, -1.0, dim, n_pts)
-        g0 = _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 0)
-        g1 = _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 1)
-        g2 = _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 2)
-        _grad(J, row, angp[j, 5], g0, g1, g2, 1.0, dim, n_pts)
-        _grad(J, row, angp[j, 4], g0, g1, g2, -1.0, dim, n_pts)
+        gr = (t[0] / nn * cs - (u[0] - ua / n2 * a[0]) * sn,
+              t[1] / nn * cs - (u[1] - ua / n2 * a[1]) * sn,
+              t[2] / nn * cs - (u[2] - ua / n2 * a[2]) * sn)
+        ga = (_ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 0),
+              _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 1),
+              _ga(rxu, a, r, u, S, nn, n2, ra, ua, cs, sn, 2))
+        # + at the head of each vector, - at its tail: (i1, i0) u, (i3, i2) r, (i5, i4) a
+        grads = (gu, gu, gr, gr, ga, ga)
+        ends = (i1, i0, i3, i2, i5, i4)
+        for e in range(6):
+            i = ends[e]
+            if i < n_pts:
+                g = grads[e]
+                sign = 1.0 if e % 2 == 0 else -1.0
+                J[row, i * dim] += sign * g[0]
+                J[row, i * dim + 1] += sign * g[1]
+                if dim == 3:
+                    J[row, i * dim + 2] += sign * g[2]
         J[row, n - na + j] += -S * sn - C * cs
 
 
 @njit(cache=True)
 def angle_values(q, dim, n_pts, angp, const, out):
     """`_kernels.angle_values`."""
+    X = _extended(q, const, dim, n_pts, False) if angp.shape[0] else const
     for j in range(angp.shape[0]):
-        u = _sub(_p(q, const, angp[j, 1], dim, n_pts), _p(q, const, angp[j, 0], dim, n_pts))
-        r = _sub(_p(q, const, angp[j, 3], dim, n_pts), _p(q, const, angp[j, 2], dim, n_pts))
-        a = _sub(_p(q, const, angp[j, 5], dim, n_pts), _p(q, const, angp[j, 4], dim, n_pts))
+        i0, i1, i2, i3, i4, i5 = angp[j, 0], angp[j, 1], angp[j, 2], angp[j, 3], angp[j, 4], \
+            angp[j, 5]
+        u = (X[i1, 0] - X[i0, 0], X[i1, 1] - X[i0, 1], X[i1, 2] - X[i0, 2])
+        r = (X[i3, 0] - X[i2, 0], X[i3, 1] - X[i2, 1], X[i3, 2] - X[i2, 2])
+        a = (X[i5, 0] - X[i4, 0], X[i5, 1] - X[i4, 1], X[i5, 2] - X[i4, 2])
         n2 = _dot(a, a)
         S = _dot(a, _cross(r, u)) / math.sqrt(n2)
         C = _dot(r, u) - _dot(r, a) * _dot(u, a) / n2
@@ -175,19 +182,24 @@ def convective(q, qd, dim, n_pts, pairs, angp, const, out):
     nd = pairs.shape[0]
     na = angp.shape[0]
     n = q.size
+    X = _extended(q, const, dim, n_pts, False)
+    V = _extended(qd, const, dim, n_pts, True)
     for k in range(nd):
-        dv = _sub(_v(qd, pairs[k, 0], dim, n_pts), _v(qd, pairs[k, 1], dim, n_pts))
+        i, j = pairs[k, 0], pairs[k, 1]
+        dv = (V[i, 0] - V[j, 0], V[i, 1] - V[j, 1], V[i, 2] - V[j, 2])
         s = 0.0
         for c in range(3):
             s += dv[c] ** 2
         out[k] = 2.0 * s
     for j in range(na):
-        u = _sub(_p(q, const, angp[j, 1], dim, n_pts), _p(q, const, angp[j, 0], dim, n_pts))
-        u1 = _sub(_v(qd, angp[j, 1], dim, n_pts), _v(qd, angp[j, 0], dim, n_pts))
-        r = _sub(_p(q, const, angp[j, 3], dim, n_pts), _p(q, const, angp[j, 2], dim, n_pts))
-        r1 = _sub(_v(qd, angp[j, 3], dim, n_pts), _v(qd, angp[j, 2], dim, n_pts))
-        a = _sub(_p(q, const, angp[j, 5], dim, n_pts), _p(q, const, angp[j, 4], dim, n_pts))
-        a1 = _sub(_v(qd, angp[j, 5], dim, n_pts), _v(qd, angp[j, 4], dim, n_pts))
+        i0, i1, i2, i3, i4, i5 = angp[j, 0], angp[j, 1], angp[j, 2], angp[j, 3], angp[j, 4], \
+            angp[j, 5]
+        u = (X[i1, 0] - X[i0, 0], X[i1, 1] - X[i0, 1], X[i1, 2] - X[i0, 2])
+        u1 = (V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2])
+        r = (X[i3, 0] - X[i2, 0], X[i3, 1] - X[i2, 1], X[i3, 2] - X[i2, 2])
+        r1 = (V[i3, 0] - V[i2, 0], V[i3, 1] - V[i2, 1], V[i3, 2] - V[i2, 2])
+        a = (X[i5, 0] - X[i4, 0], X[i5, 1] - X[i4, 1], X[i5, 2] - X[i4, 2])
+        a1 = (V[i5, 0] - V[i4, 0], V[i5, 1] - V[i4, 1], V[i5, 2] - V[i4, 2])
         theta = q[n - na + j]
         w = qd[n - na + j]
         t1 = _cross(r, u)
