@@ -19,7 +19,12 @@ def workspace(n, rowptr, cols):
     The work arrays of `kcp_fast` for n coordinates and the Jacobian pattern (rowptr, cols).
 
     (M, L, J, Jfull, row nonzeros of L, their counts, column nonzeros, their counts, marks,
-    an index buffer, the lower pattern of M as (mptr, mcols), an accumulator).
+    an index buffer, the lower pattern of M as (mptr, mcols), an accumulator, the values of
+    L by column in the order of the column nonzeros, the place of each row nonzero in its
+    column's list). The
+    nonzeros of L are its structure, found once here from the pattern of M (the
+    elimination tree's reach of each row: every entry that can be nonzero, ascending);
+    an entry that comes out an exact zero in a frame is kept (its products are zeros).
     """
     m = len(rowptr) - 1
     lower = [set() for _ in range(n)]
@@ -32,10 +37,27 @@ def workspace(n, rowptr, cols):
     mptr = np.zeros(n + 1, np.int64)
     mptr[1:] = np.cumsum([len(x) for x in lower])
     mcols = np.array([b for x in lower for b in sorted(x)], np.int64)
+    rnz, rcnt = np.zeros((n, n), np.int64), np.zeros(n, np.int64)
+    cnz, ccnt = np.zeros((n, n), np.int64), np.zeros(n, np.int64)
+    rpos = np.zeros((n, n), np.int64)
+    parent = [-1] * n
+    for i in range(n):
+        reach = set()
+        for j in lower[i]:
+            while j != i and j not in reach and j >= 0:
+                reach.add(j)
+                if parent[j] < 0:
+                    parent[j] = i
+                j = parent[j]
+        for j in sorted(reach):
+            rnz[i, rcnt[i]] = j
+            rpos[i, rcnt[i]] = ccnt[j]
+            rcnt[i] += 1
+            cnz[j, ccnt[j]] = i
+            ccnt[j] += 1
     return (np.zeros((n, n)), np.zeros((n, n)), np.zeros((m, n)), np.zeros((m, n)),
-            np.zeros((n, n), np.int64), np.zeros(n, np.int64), np.zeros((n, n), np.int64),
-            np.zeros(n, np.int64), np.zeros(n, np.bool_), np.zeros(n, np.int64), mptr, mcols,
-            np.zeros(n))
+            rnz, rcnt, cnz, ccnt, np.zeros(n, np.bool_), np.zeros(n, np.int64), mptr, mcols,
+            np.zeros(n), np.zeros((n, n)), rpos)
 
 
 @njit(cache=True)
@@ -69,49 +91,33 @@ def _normal(J, rowptr, cols, w_eff, alpha, M, ws):
 @njit(cache=True)
 def _chol(M, ws):
     """
-    `_kernels._cholesky` by the nonzeros of L; False where M is not positive definite.
+    `_kernels._cholesky` by the structure of L; False where M is not positive definite.
 
     Row i of L solves L[:i, :i] y = M[i, :i] column by column: each y_j found updates the
     rows below it that column j of L reaches, in ascending j, which subtracts the same
-    products in the same order as the row-by-row dot products of `_kernels._cholesky`.
+    products in the same order as the row-by-row dot products of `_kernels._cholesky`
+    (the products with entries outside the structure, zeros, left out; those with its
+    entries that are zero in this frame subtract exact zeros).
     """
-    L, rnz, rcnt, cnz, ccnt, mark = ws[1], ws[4], ws[5], ws[6], ws[7], ws[8]
-    mptr, mcols, x = ws[10], ws[11], ws[12]
+    L, rnz, rcnt, cnz, x, Lc, rpos = ws[1], ws[4], ws[5], ws[6], ws[12], ws[13], ws[14]
     n = M.shape[0]
-    for i in range(n):          # clear what the last factor wrote
-        for e in range(rcnt[i]):
-            L[i, rnz[i, e]] = 0.0
-        rcnt[i] = 0
-        ccnt[i] = 0
     for i in range(n):
-        fi = mcols[mptr[i]]
-        for e in range(mptr[i], mptr[i + 1] - 1):
-            j = mcols[e]
-            if M[i, j] != 0.0:
-                x[j] = M[i, j]
-                mark[j] = True
-        cnt = 0
-        for j in range(fi, i):
-            if not mark[j]:
-                continue
-            mark[j] = False
+        cnt = rcnt[i]
+        for e in range(cnt):
+            j = rnz[i, e]
+            x[j] = M[i, j]
+        for e in range(cnt):
+            j = rnz[i, e]
             v = x[j] / L[j, j]
-            x[j] = 0.0
-            if v != 0.0:
-                L[i, j] = v
-                rnz[i, cnt] = j
-                cnt += 1
-                for e in range(ccnt[j]):
-                    r = cnz[j, e]
-                    x[r] -= L[r, j] * v
-                    mark[r] = True
-                cnz[j, ccnt[j]] = i
-                ccnt[j] += 1
+            L[i, j] = v
+            here = rpos[i, e]          # column j's rows above i come first in its list
+            Lc[j, here] = v
+            for f in range(here):
+                x[cnz[j, f]] -= Lc[j, f] * v
         s = M[i, i]
         for e in range(cnt):
             k = rnz[i, e]
             s -= L[i, k] * L[i, k]
-        rcnt[i] = cnt
         if s <= 0.0:
             return False
         L[i, i] = math.sqrt(s)
@@ -121,7 +127,7 @@ def _chol(M, ws):
 @njit(cache=True)
 def _solve(ws, b, x):
     """`_kernels._chol_solve` by the nonzeros of L."""
-    L, rnz, rcnt, cnz, ccnt = ws[1], ws[4], ws[5], ws[6], ws[7]
+    L, rnz, rcnt, cnz, ccnt, Lc = ws[1], ws[4], ws[5], ws[6], ws[7], ws[13]
     n = b.size
     for i in range(n):
         s = b[i]
@@ -132,8 +138,7 @@ def _solve(ws, b, x):
     for i in range(n - 1, -1, -1):
         s = x[i]
         for e in range(ccnt[i]):
-            k = cnz[i, e]
-            s -= L[k, i] * x[k]
+            s -= Lc[i, e] * x[cnz[i, e]]
         x[i] = s / L[i, i]
 
 
