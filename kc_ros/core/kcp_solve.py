@@ -21,43 +21,57 @@ def workspace(n, rowptr, cols):
     (M, L, J, Jfull, row nonzeros of L, their counts, column nonzeros, their counts, marks,
     an index buffer, the lower pattern of M as (mptr, mcols), an accumulator, the values of
     L by column in the order of the column nonzeros, the place of each row nonzero in its
-    column's list). The
-    nonzeros of L are its structure, found once here from the pattern of M (the
-    elimination tree's reach of each row: every entry that can be nonzero, ascending);
-    an entry that comes out an exact zero in a frame is kept (its products are zeros).
+    column's list). The nonzeros of L are its structure, found once here from the pattern
+    of M (`_symbolic`): every entry that can be nonzero, ascending; an entry that comes out
+    an exact zero in a frame is kept (its products are zeros).
     """
     m = len(rowptr) - 1
-    lower = [set() for _ in range(n)]
-    for r in range(m):
-        row = cols[rowptr[r]:rowptr[r + 1]]
-        for a in row:
-            lower[a].update(int(b) for b in row if b <= a)
-    for i in range(n):
-        lower[i].add(i)
+    B = np.zeros((m, n))
+    rows = np.repeat(np.arange(m), np.diff(rowptr))
+    B[rows, cols] = 1.0
+    P = np.tril(B.T @ B > 0.0) | np.eye(n, dtype=bool)    # M's lower pattern
+    counts = P.sum(axis=1)
     mptr = np.zeros(n + 1, np.int64)
-    mptr[1:] = np.cumsum([len(x) for x in lower])
-    mcols = np.array([b for x in lower for b in sorted(x)], np.int64)
-    rnz, rcnt = np.zeros((n, n), np.int64), np.zeros(n, np.int64)
-    cnz, ccnt = np.zeros((n, n), np.int64), np.zeros(n, np.int64)
-    rpos = np.zeros((n, n), np.int64)
-    parent = [-1] * n
-    for i in range(n):
-        reach = set()
-        for j in lower[i]:
-            while j != i and j not in reach and j >= 0:
-                reach.add(j)
-                if parent[j] < 0:
-                    parent[j] = i
-                j = parent[j]
-        for j in sorted(reach):
-            rnz[i, rcnt[i]] = j
-            rpos[i, rcnt[i]] = ccnt[j]
-            rcnt[i] += 1
-            cnz[j, ccnt[j]] = i
-            ccnt[j] += 1
+    mptr[1:] = np.cumsum(counts)
+    mcols = np.nonzero(P)[1].astype(np.int64)             # row by row, ascending
+    rnz, rcnt, cnz, ccnt, rpos = _symbolic(n, mptr, mcols)
     return (np.zeros((n, n)), np.zeros((n, n)), np.zeros((m, n)), np.zeros((m, n)),
             rnz, rcnt, cnz, ccnt, np.zeros(n, np.bool_), np.zeros(n, np.int64), mptr, mcols,
             np.zeros(n), np.zeros((n, n)), rpos)
+
+
+@njit(cache=True)
+def _symbolic(n, mptr, mcols):
+    """
+    The structure of the Cholesky factor of a matrix of lower pattern (mptr, mcols): each
+    row's nonzeros (its reach in the elimination tree), ascending, the rows of each column,
+    ascending, and the place of each row nonzero in its column's list.
+    """
+    rnz, rcnt = np.zeros((n, n), np.int64), np.zeros(n, np.int64)
+    cnz, ccnt = np.zeros((n, n), np.int64), np.zeros(n, np.int64)
+    rpos = np.zeros((n, n), np.int64)
+    parent = np.full(n, -1, np.int64)
+    mark = np.full(n, -1, np.int64)
+    reach = np.zeros(n, np.bool_)
+    for i in range(n):
+        mark[i] = i
+        for e in range(mptr[i], mptr[i + 1]):
+            j = mcols[e]
+            while j >= 0 and mark[j] != i:
+                mark[j] = i
+                reach[j] = True
+                if parent[j] < 0:
+                    parent[j] = i
+                j = parent[j]
+        for j in range(i):       # ascending
+            if reach[j]:
+                reach[j] = False
+                rnz[i, rcnt[i]] = j
+                rpos[i, rcnt[i]] = ccnt[j]
+                rcnt[i] += 1
+                cnz[j, ccnt[j]] = i
+                ccnt[j] += 1
+    return rnz, rcnt, cnz, ccnt, rpos
 
 
 @njit(cache=True)
