@@ -15,7 +15,7 @@ depends on the layout) are left to the caller.
 import numpy as np
 from numba import njit
 
-from kc_ros.core._kernels import evaluate
+from kc_ros.core.kcp_kernel import evaluate
 
 
 @njit(cache=True)
@@ -65,7 +65,7 @@ def _all_finite(x):
 
 @njit(cache=True)
 def kinematic_solve(q_start, z, ind, dep, rows, phi_tol, newton_iterations, halvings, slack,
-                    dim, n_pts, pairs, L2, angp, const):
+                    dim, n_pts, pairs, L2, angp, const, rowptr, cols):
     """
     The Newton iteration of `KinematicSolver.solve` compiled, step for step.
 
@@ -90,8 +90,8 @@ def kinematic_solve(q_start, z, ind, dep, rows, phi_tol, newton_iterations, halv
     for a in range(k):
         q[ind[a]] = z[a]
     phi = np.empty(m)
-    J = np.empty((m, n))
-    evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
+    J = np.zeros((m, n))      # written on its pattern only (rowptr, cols) from here on
+    evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, True)
     A = np.empty((nd, nd))
     r = np.empty(nd)
     dq = np.empty(nd)
@@ -125,7 +125,7 @@ def kinematic_solve(q_start, z, ind, dep, rows, phi_tol, newton_iterations, halv
         for _ in range(halvings + 1):       # backtracking on |Phi|
             for a in range(nd):
                 q[dep[a]] = q0[a] - dq[a]
-            evaluate(q, dim, n_pts, pairs, L2, angp, const, phi, J, True)
+            evaluate(q, dim, n_pts, pairs, L2, angp, const, rowptr, cols, phi, J, True)
             new = _max_rows(phi, rows)
             if new < size or not _all_finite(phi):
                 break

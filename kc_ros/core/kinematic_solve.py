@@ -103,11 +103,14 @@ class KinematicSolver:
         self._dep_key = self._dep = None
         self._evaluate = self._convective_kernel = self._solve_kernel = None
         if projector.compiled:
-            from kc_ros.core._kernels import convective, evaluate
             from kc_ros.core.ekf_kernels import kinematic_solve
+            from kc_ros.core.kcp_kernel import convective, evaluate, jacobian_pattern
             self._evaluate, self._convective_kernel = evaluate, convective
             self._solve_kernel = kinematic_solve
         self._kargs = projector.kernel_args
+        if self._evaluate is not None:      # the sparse kernels' Jacobian pattern
+            dim, n_pts, pairs, _, angp, _ = self._kargs
+            self._pattern = jacobian_pattern(model.n_coords, dim, n_pts, pairs, angp)
 
     def constraints(self, q, want_jac=True):
         """Phi(q) and Phi_q(q), compiled where possible."""
@@ -115,8 +118,8 @@ class KinematicSolver:
             return self.cons.evaluate(q, jacobian=want_jac)
         cons = self.cons
         phi = np.empty(cons.n_constraints)
-        J = np.empty((cons.n_constraints, cons.n_coords))
-        self._evaluate(np.asarray(q, float), *self._kargs, phi, J, want_jac)
+        J = np.zeros((cons.n_constraints, cons.n_coords))
+        self._evaluate(np.asarray(q, float), *self._kargs, *self._pattern, phi, J, want_jac)
         return phi, J
 
     def jacobian(self, q):
@@ -280,7 +283,7 @@ class KinematicSolver:
         dep, rows = self._dep
         q, phi, J, A, iterations, converged = self._solve_kernel(
             q_start, z, ind, dep, rows, self.projector.phi_tol, _NEWTON_ITERATIONS, _HALVINGS,
-            _REDUNDANT_SLACK, *self._kargs)
+            _REDUNDANT_SLACK, *self._kargs, *self._pattern)
         n, k = q.size, ind.size
         T = np.zeros((n, k))
         T[ind, np.arange(k)] = 1.0
