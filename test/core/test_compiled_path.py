@@ -350,3 +350,41 @@ def test_the_sparse_kcp_kernel_is_the_dense_one(fourbar):
                 np.testing.assert_array_equal(x, y)
             zero_weight += bool((a[3][:model.n_markers * model.dimension] <= 0).any())
         assert zero_weight >= 2    # frames with occluded markers among them
+
+
+@pytest.mark.parametrize('name', ['fourbar.yaml', 'chain40', 'walking5_clusters_calibrated.yaml'])
+def test_the_sparse_constraint_kernels_are_the_dense_ones(name):
+    """
+    kcp_kernel's evaluate, convective and angle_values (the EKF's and the sparse
+    projection's) give _kernels' numbers to the bit, at configurations near and far from
+    the model (random points and angles, constants among the points where the model has
+    them).
+    """
+    from kc_ros.core import _kernels as dense, kcp_kernel as sparse
+    from kc_ros.core.projector import Projector
+    model = chain_model() if name == 'chain40' else load_model(config_path(name))
+    dim, n_pts, pairs, L2, angp, const = Projector(model).kernel_args
+    n, m = model.n_coords, model.constraints.n_constraints
+    pattern = sparse.jacobian_pattern(n, dim, n_pts, pairs, angp)
+    rng = np.random.default_rng(7)
+    for scale in (1e-3, 1.0, 30.0):
+        q = rng.standard_normal(n) * scale * model.length_scale
+        q[n_pts * dim:] = rng.uniform(-np.pi, np.pi, n - n_pts * dim)
+        qd = rng.standard_normal(n)
+        for jac in (True, False):
+            want_phi, want_J = np.empty(m), np.zeros((m, n))
+            dense.evaluate(q, dim, n_pts, pairs, L2, angp, const, want_phi, want_J, jac)
+            phi, J = np.empty(m), np.zeros((m, n))
+            sparse.evaluate(q, dim, n_pts, pairs, L2, angp, const, *pattern, phi, J, jac)
+            np.testing.assert_array_equal(phi, want_phi)
+            if jac:
+                np.testing.assert_array_equal(J, want_J)
+        want, got = np.empty(m), np.empty(m)
+        dense.convective(q, qd, dim, n_pts, pairs, angp, const, want)
+        sparse.convective(q, qd, dim, n_pts, pairs, angp, const, got)
+        np.testing.assert_array_equal(got, want)
+        want, got = np.empty(len(angp)), np.empty(len(angp))
+        dense.angle_values(q, dim, n_pts, angp, const, want)
+        sparse.angle_values(q, dim, n_pts, angp, const, got)
+        np.testing.assert_array_equal(got, want)
+    assert len(angp) > 0 or name != 'fourbar.yaml'
