@@ -291,12 +291,18 @@ def test_node_publishes_the_views_with_their_types(tmp_path):
             assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
             executor.spin_once(timeout_sec=0.1)
         t0 = 1_700_000_000 * 10**9
-        for k in range(20):
+        # Our readers see the node's writers before its writers always see our readers (DDS
+        # matches the two ends apart): the first outputs of a topic may be lost, so clouds
+        # go on (at most 200) until every topic has had 15.
+        for k in range(200):
             theta = 0.1 * k
             markers = np.array([[2 * np.cos(theta), 2 * np.sin(theta), 0.0], [7.0, 4.0, 0.0]])
             pub.publish(cloud_from_points(markers, Header(stamp=stamp_from_ns(t0 + k * 10**7),
                                                           frame_id='world')))
             executor.spin_once(timeout_sec=0.01)
+            if k >= 19 and all(len(v) >= 15 for v in got.values()) \
+                    or time.monotonic() > deadline:
+                break
         while any(len(v) < 15 for v in got.values()) and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
         types = dict(TOPICS)
