@@ -84,3 +84,23 @@ def test_auto_meets_the_targets(members, name, index, request):
     scores = evaluate(members[index], {k: METHODS[k] for k in ('paper', name)})
     ratio = ratios(scores)[name]
     assert meets(name, ratio, margin=0.95), f'{members[index].label}: ratios {ratio}'
+
+
+@pytest.mark.parametrize('seed, label', [(0, '#20 '), (1, '#14 ')])
+def test_coloured_members_that_the_cross_validation_misleads_keep_the_prior(seed, label):
+    """
+    Two coloured (sinusoidal) four-bars where the cross-validation picked its highest
+    cut-off, 30 Hz, and had 2.2x / 1.6x the paper's velocity error (4.5x / 3.7x on the
+    accelerations): the paper's pair predicts their markers within PRIOR_PREDICTS of the
+    corruption's variance, so 'auto' keeps it, says so, and is the paper.
+    """
+    from kc_ros.core.autotune import PRIOR_PREDICTS
+    member = [m for m in family(24, seed) if m.label.startswith(label)][0]
+    assert member.noise == 'sinusoidal'
+    scores = evaluate(member, {k: METHODS[k] for k in ('paper', 'kcp-auto')})
+    tuned = scores['kcp-auto']['tuned']
+    assert "the paper's Newmark pair" in tuned['fallback']
+    variance = 2 * tuned['constraint_noise'] ** 2
+    assert tuned['prior_prediction_error'] < PRIOR_PREDICTS * variance
+    assert tuned['smoother.cutoff_hz'] == pytest.approx(2.5684, abs=1e-3)
+    assert meets('kcp-auto', ratios(scores)['kcp-auto'], margin=0.95)
