@@ -22,9 +22,7 @@ from kc_ros.core import frame_kernels as fk
 from kc_ros.core.estimates import Estimate
 from kc_ros.core.estimators.newmark_path import NewmarkPath
 from kc_ros.core.frames import ABSOLUTE_BOUND
-from kc_ros.core.kcp_kernel import jacobian_pattern
 from kc_ros.core.kc_projector import _REGULAR_TOL
-from kc_ros.core.kcp_solve import workspace
 from kc_ros.core.projector import _EPS_WEIGHT
 
 
@@ -119,11 +117,11 @@ class FramePath:
         self.ic = np.array([dim, model.n_points, model.n_markers, proj.max_iterations,
                             proj.refinements, pipe._projection.iterations, self.kc], np.int64)
         _, _, pairs, L2, angp, const = proj.kernel_args
-        pattern = jacobian_pattern(self.n, dim, model.n_points, pairs, angp)
+        *pattern, work = proj.sparse_work()
         self.consts = (np.ascontiguousarray(model.weights, float),
                        np.ascontiguousarray(frames._reach, float),
                        np.ascontiguousarray(model.fixed[:, :dim], float), pairs, L2, angp,
-                       const, *pattern, workspace(self.n, *pattern),
+                       const, *pattern, work,
                        np.asarray(proj._drivers, np.int64), np.asarray(proj._kc_free, np.int64))
         self._kc_free = np.zeros(self.n, bool)
         self._no_patterns = np.zeros((0, self.n), bool)    # kc: no weight-0 patterns

@@ -18,7 +18,7 @@ def workspace(n, rowptr, cols):
     """
     The work arrays of `kcp_fast` for n coordinates and the Jacobian pattern (rowptr, cols).
 
-    (M, L, J, Jfull, row nonzeros of L, their counts, column nonzeros, their counts, marks,
+    (M, L, J, Jfull, row nonzeros of L, their counts, column nonzeros, their counts,
     an index buffer, the lower pattern of M as (mptr, mcols), an accumulator, the values of
     L by column in the order of the column nonzeros, the place of each row nonzero in its
     column's list). The nonzeros of L are its structure, found once here from the pattern
@@ -36,8 +36,8 @@ def workspace(n, rowptr, cols):
     mcols = np.nonzero(P)[1].astype(np.int64)             # row by row, ascending
     rnz, rcnt, cnz, ccnt, rpos = _symbolic(n, mptr, mcols)
     return (np.zeros((n, n)), np.zeros((n, n)), np.zeros((m, n)), np.zeros((m, n)),
-            rnz, rcnt, cnz, ccnt, np.zeros(n, np.bool_), np.zeros(n, np.int64), mptr, mcols,
-            np.zeros(n), np.zeros((n, n)), rpos)
+            rnz, rcnt, cnz, ccnt, np.zeros(n, np.int64), mptr, mcols, np.zeros(n),
+            np.zeros((n, n)), rpos)
 
 
 @njit(cache=True)
@@ -80,7 +80,7 @@ def _normal(J, rowptr, cols, w_eff, alpha, M, ws):
     `_kernels._normal_matrix`, its lower triangle (all `_chol` reads): the nonzeros of
     each row found on its pattern, M cleared on its pattern only.
     """
-    idx, mptr, mcols = ws[9], ws[10], ws[11]
+    idx, mptr, mcols = ws[8], ws[9], ws[10]
     n = M.shape[0]
     for i in range(n):
         for e in range(mptr[i], mptr[i + 1]):
@@ -113,7 +113,7 @@ def _chol(M, ws):
     (the products with entries outside the structure, zeros, left out; those with its
     entries that are zero in this frame subtract exact zeros).
     """
-    L, rnz, rcnt, cnz, x, Lc, rpos = ws[1], ws[4], ws[5], ws[6], ws[12], ws[13], ws[14]
+    L, rnz, rcnt, cnz, x, Lc, rpos = ws[1], ws[4], ws[5], ws[6], ws[11], ws[12], ws[13]
     n = M.shape[0]
     for i in range(n):
         cnt = rcnt[i]
@@ -141,7 +141,7 @@ def _chol(M, ws):
 @njit(cache=True)
 def _solve(ws, b, x):
     """`_kernels._chol_solve` by the nonzeros of L."""
-    L, rnz, rcnt, cnz, ccnt, Lc = ws[1], ws[4], ws[5], ws[6], ws[7], ws[13]
+    L, rnz, rcnt, cnz, ccnt, Lc = ws[1], ws[4], ws[5], ws[6], ws[7], ws[12]
     n = b.size
     for i in range(n):
         s = b[i]
@@ -371,9 +371,8 @@ class SparseKcp:
     def __init__(self):
         self._work = {}
 
-    def __call__(self, q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol,
-                 max_iterations, refinements, eps_weight, dim, n_pts, pairs, L2, angp, const):
-        n = q_star.size
+    def work(self, n, dim, n_pts, pairs, angp):
+        """(rowptr, cols, workspace) of n coordinates and the constraint set of ``pairs``."""
         work = self._work.get(id(pairs))
         if work is None or work[0] is not pairs or work[1] != n:
             rowptr, cols = jacobian_pattern(n, dim, n_pts, pairs, angp)
@@ -381,7 +380,12 @@ class SparseKcp:
             if len(self._work) >= 64:
                 self._work.clear()
             self._work[id(pairs)] = work
-        _, _, rowptr, cols, ws = work
+        return work[2:]
+
+    def __call__(self, q_star, qd_star, qdd_star, w, q_start, lam, alpha, dq_tol, phi_tol,
+                 max_iterations, refinements, eps_weight, dim, n_pts, pairs, L2, angp, const):
+        n = q_star.size
+        rowptr, cols, ws = self.work(n, dim, n_pts, pairs, angp)
         q, qd, qdd, lam = np.empty(n), np.empty(n), np.empty(n), np.array(lam, float)
         ok, res, vres, ares, it, conv = kcp_fast(
             q_star, qd_star, qdd_star, w, q_start, alpha, dq_tol, phi_tol, max_iterations,

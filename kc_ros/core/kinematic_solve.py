@@ -104,13 +104,11 @@ class KinematicSolver:
         self._evaluate = self._convective_kernel = self._solve_kernel = None
         if projector.compiled:
             from kc_ros.core.ekf_kernels import kinematic_solve
-            from kc_ros.core.kcp_kernel import convective, evaluate, jacobian_pattern
+            from kc_ros.core.kcp_kernel import convective, evaluate
             self._evaluate, self._convective_kernel = evaluate, convective
             self._solve_kernel = kinematic_solve
+            self._pattern = projector.sparse_work()[:2]   # the sparse kernels' Jacobian pattern
         self._kargs = projector.kernel_args
-        if self._evaluate is not None:      # the sparse kernels' Jacobian pattern
-            dim, n_pts, pairs, _, angp, _ = self._kargs
-            self._pattern = jacobian_pattern(model.n_coords, dim, n_pts, pairs, angp)
 
     def constraints(self, q, want_jac=True):
         """Phi(q) and Phi_q(q), compiled where possible."""

@@ -130,6 +130,17 @@ class Projector:
         """True where the numba kernels are used (numba installed and ``compiled``)."""
         return self._kernel is not None
 
+    def sparse_work(self):
+        """
+        (rowptr, cols, workspace) of the compiled kernels on this projector's constraints:
+        the Jacobian pattern and the work arrays `kcp_solve.SparseKcp` projects with (the
+        frame kernel and the EKF's solver use the same ones), or None without numba.
+        """
+        if self._kernel is None:
+            return None
+        dim, n_pts, pairs, _, angp, _ = self._kargs
+        return self._kernel.work(self.cons.n_coords, dim, n_pts, pairs, angp)
+
     @property
     def kernel_args(self):
         """
@@ -335,6 +346,13 @@ class Projector:
             x -= np.linalg.solve(M, w * (x - x_star) + J.T @ (sigma + alpha * (J @ x + c)))
             sigma += alpha * (J @ x + c)
         return x
+
+    def _free_at(self, q, zero):
+        """`_free` at configuration q, Phi_q evaluated only for a pattern not cached yet."""
+        if not zero.any():
+            return zero
+        hit = self._free_cache.get(zero.tobytes())
+        return hit if hit is not None else self._free(self.cons.evaluate(q)[1], zero)
 
     def _free(self, J, zero):
         """Weight-0 coordinates left undetermined by the constraints (cached per pattern)."""
