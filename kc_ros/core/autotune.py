@@ -190,11 +190,11 @@ def choose(model, params, auto, held, make_pipeline):
             prior = tuple(float(x) for x in cutoff_from_newmark(*FALLBACK_NEWMARK))
             out['prior_prediction_error'] = score(*prior)
             variance = model.dimension * level ** 2
-        if coloured and (out['prediction_error'] < COLOURED_RATIO ** 2 * variance
-                         or out['prior_prediction_error'] < PRIOR_PREDICTS * variance):
-            fc, damping = prior
-        elif coloured and params['method'] != 'ekf' and 'kalman.process_noise' not in auto:
-            del out['fallback']
+            if (out['prediction_error'] < COLOURED_RATIO ** 2 * variance
+                    or out['prior_prediction_error'] < PRIOR_PREDICTS * variance):
+                fc, damping = prior
+            elif params['method'] != 'ekf' and 'kalman.process_noise' not in auto:
+                del out['fallback']
         gamma, beta = newmark_from_cutoff(fc, damping, h)
         out.update({'smoother.cutoff_hz': fc, 'smoother.damping': damping,
                     'smoother.gamma': gamma, 'smoother.beta': beta})

@@ -75,9 +75,7 @@ def project_determined(projector, q_star, qd_star, qdd_star, weights, q_start):
     zero = w <= 0.0
     if not zero.any() or not np.isfinite(q0).all():
         return None
-    free = projector._free_cache.get(zero.tobytes())     # Phi_q only where not met before
-    if free is None:
-        free = projector._free(projector.cons.evaluate(q0)[1], zero)
+    free = projector._free_at(q0, zero)
     dim, n_pts = projector.cons.dimension, projector.cons.n_points
     free_pts = free[:n_pts * dim].reshape(n_pts, dim).any(axis=1)
     free_pts |= weakly_held(projector._body_point_rows,

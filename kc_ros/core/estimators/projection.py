@@ -62,17 +62,13 @@ class FrameProjection:
         does not come out with velocities of 1e8 m/s.
         """
         out = self._project(frame, q_in, v, a, measured.copy())
-        if out[3].converged or track is None or self.projector.method == 'raw':
-            measured[:] = out[5]
-            return out[:5]
-        start = np.where(frame.measured, q_in, track.first_guess(frame))
-        if np.array_equal(start, q_in, equal_nan=True):
-            measured[:] = out[5]
-            return out[:5]
-        again = self._project(frame, start, v, a, measured.copy())
-        if again[3].converged:
-            track.replaced += 1
-            out = again
+        if not (out[3].converged or track is None or self.projector.method == 'raw'):
+            start = np.where(frame.measured, q_in, track.first_guess(frame))
+            if not np.array_equal(start, q_in, equal_nan=True):
+                again = self._project(frame, start, v, a, measured.copy())
+                if again[3].converged:
+                    track.replaced += 1
+                    out = again
         measured[:] = out[5]
         return out[:5]
 
