@@ -294,6 +294,8 @@ class Labeller(CloudPlacement):
         labels = self._assign(pts, P, sigma, usable)
         first = labels.copy()
         self._rigid(labels, pts, P, sigma, self._unambiguous(labels, pts, t))
+        self._reclaim(labels, pts)
+        self._joint_conflicts(labels, pts)
         kept = (labels >= 0).sum()
         if usable.sum() >= 3 and kept < USABLE_SHARE * min(usable.sum(), len(pts)):
             labels[:] = -1          # the prediction is unusable: start from the distances

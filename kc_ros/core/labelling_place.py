@@ -14,6 +14,12 @@ After the gated assignment on the predictions (`kc_ros.core.labelling`):
   exchanged within a body fail each other; in a body of three markers, two exchanged
   with the third occluded hold the distances the labels as given would: they lose
   their points).
+* the reclaim: a body of more markers than a rigid body's worth, none labelled, whose
+  distances fit in full (a proper rigid motion) on points the prediction gave to bodies
+  of fewer than a rigid body's worth of labels takes them (those bodies lose theirs);
+* the joint check: where bodies' shared points disagree (`CONFLICT_SLACK` times the
+  placement's tolerance), the bodies are kept grown from the one with most labels,
+  joined ones first, each where its shape holds with the shared points of those kept;
 * the search: markers without a point are looked for among the points left, by
   component (`kc_ros.core.shape_match`). A component placed from nothing may have taken
   a body alike (a thigh's cluster for the shank's), and a component is then left without
@@ -24,6 +30,8 @@ After the gated assignment on the predictions (`kc_ros.core.labelling`):
 """
 
 import numpy as np
+
+from kc_ros.core.shape_match import JOINT_TOLERANCES
 
 # A marker whose rigid distances fail (this share or more; worst first, so that a ghost
 # goes before the markers it puts out of their distances) loses its point.
@@ -36,6 +44,9 @@ START_RETRIES = 4
 # path at most (its change of velocity from one frame to the next, a few millimetres; a
 # marker the capture mistracks jumps by up to 20 mm); a ghost lands there only by chance.
 PATH_TOLERANCES = 2.0
+# Bodies kept are those whose shapes hold with the shared points of the others within this
+# many times the tolerances of their placement (a margin: a body placed stays placed).
+CONFLICT_SLACK = 2.0
 _BIG = 1.0e12
 
 
@@ -83,6 +94,80 @@ class CloudPlacement:
             if keep is not None and keep[worst] and self._holds_without(worst, where):
                 continue
             labels[worst] = -1
+
+    def _reclaim(self, labels, pts):
+        """
+        A body of more markers than a rigid body's worth, none labelled, that its distances
+        alone fit in full (a proper rigid motion) on points the prediction gave to bodies
+        of fewer than a rigid body's worth of markers: it takes them, and those bodies
+        lose their labels (a body the prediction carries on the wrong points holds its few
+        distances; a rigid fit of all of another body's markers is the stronger evidence).
+        """
+        g = self.graph
+        comp_of = g.component_of
+        on = labels >= 0
+        strength = np.bincount(comp_of[on], minlength=len(g.components))
+        holder = np.full(len(pts), -1)
+        holder[labels[on]] = comp_of[on]
+        weak = (holder >= 0) & (strength[np.maximum(holder, 0)] < self.dim)
+        if not weak.any():
+            return
+        for c, markers in enumerate(g.components):
+            if len(markers) <= self.dim or strength[c] or g.budget <= 0:
+                continue
+            free = (holder < 0) | weak
+            if free.sum() <= self.dim:
+                return
+            where = np.full((self.model.n_markers, self.dim), np.nan)
+            found = g.search(c, pts, free, where)
+            if len(found) <= self.dim or not weak[list(found.values())].any():
+                continue
+            for k in {int(holder[u]) for u in found.values() if holder[u] >= 0}:
+                lost = g.components[k]
+                self.relabelled += int((labels[lost] >= 0).sum())
+                holder[np.isin(holder, [k])] = -1
+                labels[lost] = -1
+                weak[holder < 0] = False
+            for i, u in found.items():
+                labels[i], holder[u] = u, c
+            strength[c] = len(found)
+
+    def _joint_conflicts(self, labels, pts):
+        """
+        Bodies whose shared points (joint centres) disagree: grown from the body with most
+        markers labelled, joined bodies first, a body is kept where its shape holds with the
+        shared points of those kept (`MarkerDistances.shape_error`), else loses its labels.
+        """
+        g = self.graph
+        where = np.full((self.model.n_markers, self.dim), np.nan)
+        on = labels >= 0
+        where[on] = pts[labels[on]]
+        placed = [c for c in range(len(g.components)) if on[g.components[c]].any()]
+        every = g.joints(where)
+
+        def holds(c, joints):
+            return g.shape_error(c, where, joints, CONFLICT_SLACK)[0] is not None
+
+        count = {c: int(on[g.components[c]].sum()) for c in placed}
+        far = (CONFLICT_SLACK * JOINT_TOLERANCES * g.tol) ** 2
+        if len(placed) < 2 or not any(
+                ((p - q) ** 2).sum() > far for v in every.values()
+                for a, (_, p) in enumerate(v) for _, q in v[a + 1:]) and all(
+                holds(c, every) for c in placed if count[c] < self.dim):
+            return      # bodies of a rigid body's worth agree; the others hold with them
+        joins = {c: set(g.joined(c)) for c in placed}
+        kept, todo = [], sorted(placed, key=lambda c: (-count[c], c))
+        trusted = np.full_like(where, np.nan)
+        while todo:
+            c = next((k for k in todo if joins[k] & set(kept)), todo[0])
+            todo.remove(c)
+            if not holds(c, g.joints(trusted)):
+                self.relabelled += count[c]
+                labels[g.components[c]] = -1
+                where[g.components[c]] = np.nan
+                continue
+            kept.append(c)
+            trusted[g.components[c]] = where[g.components[c]]
 
     def _holds_without(self, i, where):
         """

@@ -25,6 +25,9 @@ JOINT_TOLERANCES = 3.0
 # A distance's tolerance grows with the errors of the stream's labels to this many times the
 # tolerance given (skin on a foot that rolls moves its markers by centimetres).
 WIDEST = 2.5
+# A marker at the distance of only one marker placed is placed where its point is the only
+# free one there, and this few free points would lie there by chance.
+SOLE_CHANCE = 0.05
 
 
 class MarkerDistances:
@@ -196,7 +199,7 @@ class MarkerDistances:
         pos[~m] = self.fixed[others[~m] - self.n_markers]
         return pos
 
-    def shape_error(self, comp, where, joints):
+    def shape_error(self, comp, where, joints, slack=1.0):
         """
         Squared error (m^2) of the component's calibrated bodies at their points, and the
         markers that the bodies' shapes hold with the points other bodies placed.
@@ -205,14 +208,15 @@ class MarkerDistances:
         bodies (``joints``). Returns (None, ...) where a body's shape fits its markers only
         mirrored, or a shared point lies farther than `JOINT_TOLERANCES` tolerances from
         the other's. A body with too few markers for a fit of its own is fitted with the
-        shared points: its markers are then held if that fit is as close.
+        shared points: its markers are then held if that fit is as close. ``slack``: the
+        tolerances times this.
         """
         total, held = 0.0, set()
         for markers, rows, jidx, jrows in self.shapes[comp]:
             ok = np.isfinite(where[markers]).all(axis=1)
             if not ok.any():
                 continue
-            tol = max(self.tol, float(np.mean([self.tols[i].mean() for i in markers])))
+            tol = slack * max(self.tol, float(np.mean([self.tols[i].mean() for i in markers])))
             known = [(k, np.mean([p for _, p in joints[int(j)]], axis=0))
                      for k, j in enumerate(jidx) if joints.get(int(j))]
             if ok.sum() >= self.dim:
@@ -311,6 +315,8 @@ class _Search:
         self.free, self.where, self.joints = free.copy(), where, joints
         self.allowed, self.order_by = allowed, order_by
         self.assigned = {}
+        self.sole = set()     # markers whose one placed neighbour leaves them one point
+        self.density = None
         self.best_key, self.best_assignment = (0, 0.0), {}
         self.nodes = 0
         self.limit = min(SEARCH_BUDGET, graph.budget)
@@ -340,18 +346,34 @@ class _Search:
             else:
                 e = np.zeros(idx.size)
             rank = e if self.order_by is None else self.order_by[i, idx] + e
+            sole = idx.size == 1 and ok.sum() == 1 and self._by_chance(
+                lengths[ok][0], self.g.tols[i][ok][0]) <= SOLE_CHANCE
             for k in np.argsort(rank, kind='stable'):
                 u = int(idx[k])
                 self.free[u] = False
                 self.where[i] = self.cloud[u]
                 self.assigned[i] = u
+                if sole:
+                    self.sole.add(i)
                 self.run(depth + 1, n + 1, err + float(e[k]))
+                self.sole.discard(i)
                 del self.assigned[i]
                 self.where[i] = np.nan
                 self.free[u] = True
                 if self.nodes > self.limit:
                     return
         self.run(depth + 1, n, err)
+
+    def _by_chance(self, length, tol):
+        """Free points expected within ``tol`` of a distance ``length`` from a point by chance
+        (the cloud's free points spread over the cloud's bounding box)."""
+        if self.density is None:
+            extent = np.maximum(np.ptp(self.cloud, axis=0), self.g.tol) if len(self.cloud) \
+                else np.ones(self.g.dim)
+            self.density = int(self.free.sum()) / float(np.prod(extent))
+        shell = (4.0 * np.pi * length ** 2 if self.g.dim == 3 else 2.0 * np.pi * length) \
+            * 2.0 * tol
+        return self.density * shell
 
     def _leaf(self, n, err):
         key = (n, -err)
@@ -366,7 +388,7 @@ class _Search:
         for i in self.assigned:
             bad, checked = self.g.violations(i, self.where)
             deg = len(self.g.neighbours[i][0])
-            if bad or checked < min(2, deg) and not (checked and i in held):
+            if bad or checked < min(2, deg) and not (checked and (i in held or i in self.sole)):
                 return
         key = (n, -err - joint)
         if key <= self.best_key and self.best_assignment:

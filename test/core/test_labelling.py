@@ -141,6 +141,117 @@ def test_a_body_is_found_again_after_a_long_occlusion(chain):
     assert pipe.labeller.reacquisitions >= len(body) + 20
 
 
+@pytest.mark.skipif(not C3D.is_file(), reason=f'the measured trial {C3D} is absent')
+def test_a_marker_back_beside_one_labelled_marker_of_its_body_is_labelled():
+    """
+    The c3d.org sample's left foot (three markers, no joint) with LFT3 occluded and LFT2
+    occluded for longer than ``reacquire_frames``: LFT2 back (no prediction) beside LFT1
+    has one distance to a marker placed; the only free point at that distance is it, and
+    the cloud's three ghosts are too few to put one there by chance: labelled from the
+    frame it is back. Not with 300 ghosts more in the cloud's box (the chance is high).
+    """
+    from kc_ros.io.mocap_files import read_mocap
+    model = load_model(config_path('c3d_sample01_clusters_calibrated.yaml'))
+    params = load_params(config_path('c3d_sample01_node.yaml'))
+    trial = read_mocap(C3D).select(model.marker_names)
+    markers = np.asarray(trial.markers, float)[100:200].copy()
+    t = np.arange(len(markers)) / trial.rate_hz
+    lft1, lft2, lft3 = (model.marker_names.index(n) for n in ('LFT1', 'LFT2', 'LFT3'))
+    markers[30:, lft3] = np.nan
+    markers[30:60, lft2] = np.nan
+    assert np.isfinite(markers[:, [lft1, lft2]]).all(axis=2)[60:].all()
+    cl, truth = clouds(markers, np.random.default_rng(6))
+    _, labels, _ = push_all(model, params, t, cl, 'full')
+    back = [labels[k][lft2] == np.flatnonzero(truth[k] == lft2)[0] for k in range(60, 100)]
+    assert all(back), np.flatnonzero(~np.array(back))
+
+
+@pytest.mark.skipif(not C3D.is_file(), reason=f'the measured trial {C3D} is absent')
+def test_one_distance_places_a_marker_only_where_chance_would_not():
+    """
+    `MarkerDistances.search` with LFT1 placed: LFT2's point, the only one at their
+    distance, is taken among 3 other points in a 1 m box, not among 300 (none of them at
+    the distance, but 0.3 expected there by chance: the point could be a ghost).
+    """
+    from kc_ros.core.shape_match import MarkerDistances
+    model = load_model(config_path('c3d_sample01_clusters_calibrated.yaml'))
+    g = MarkerDistances(model, 0.015)
+    lft1, lft2 = model.marker_names.index('LFT1'), model.marker_names.index('LFT2')
+    comp = g.component_of[lft1]
+    length = dict(zip(*g.neighbours[lft1]))[lft2]
+    rng = np.random.default_rng(0)
+    for n_other, found in ((3, {lft2: 1}), (300, {})):
+        other = rng.uniform(-0.5, 0.5, (4 * n_other, 3))
+        far = np.abs(np.linalg.norm(other, axis=1) - length) > 0.1
+        cloud = np.vstack([[0.0, 0.0, 0.0], [length, 0.0, 0.0], other[far][:n_other]])
+        where = np.full((model.n_markers, 3), np.nan)
+        where[lft1] = cloud[0]
+        free = np.ones(len(cloud), bool)
+        free[0] = False
+        assert g.search(comp, cloud, free, where) == found, n_other
+
+
+def measured_frame(model_file, params_file, trial_file, names):
+    """(labeller, points of the first frame where ``names`` are all seen, row of each)."""
+    from kc_ros.core.labelling import Labeller
+    from kc_ros.io.mocap_files import read_mocap
+    model = load_model(config_path(model_file))
+    params = load_params(config_path(params_file), {'input.labelling': 'full'})
+    trial = read_mocap(ROOT.parent / 'shared' / 'data' / trial_file).select(model.marker_names)
+    markers = np.asarray(trial.markers, float)
+    idx = [model.marker_names.index(n) for n in names]
+    k = int(np.flatnonzero(np.isfinite(markers[:, idx]).all(axis=(1, 2)))[0])
+    seen = np.flatnonzero(np.isfinite(markers[k]).all(axis=1))
+    row = np.full(model.n_markers, -1)
+    row[seen] = np.arange(len(seen))
+    return Labeller(model, params), markers[k, seen], row
+
+
+@pytest.mark.skipif(not C3D.is_file(), reason=f'the measured trial {C3D} is absent')
+def test_a_body_carried_onto_a_body_alike_by_the_prediction_loses_its_labels():
+    """
+    The c3d.org right thigh's labels on the right shank's points (the same plate: its
+    distances hold), the pelvis labelled right: the thigh's hip centre is far from the
+    pelvis's, and the thigh loses its labels; the pelvis keeps its own. Labels right
+    are left as they are.
+    """
+    names = ['PV1', 'PV2', 'PV3', 'pv4', 'RSK1', 'RSK2', 'RSK3', 'RSK4']
+    lab, pts, row = measured_frame('c3d_sample01_clusters_calibrated.yaml',
+                                   'c3d_sample01_node.yaml', C3D.name, names)
+    index = {n: i for i, n in enumerate(lab.model.marker_names)}
+    right = np.full(lab.model.n_markers, -1)
+    for n in names:
+        right[index[n]] = row[index[n]]
+    labels = right.copy()
+    lab._joint_conflicts(labels, pts)
+    assert np.array_equal(labels, right)
+    for k in range(1, 5):
+        labels[index[f'RTH{k}']], labels[index[f'RSK{k}']] = row[index[f'RSK{k}']], -1
+    lab._joint_conflicts(labels, pts)
+    assert (labels[[index[f'RTH{k}'] for k in range(1, 5)]] < 0).all()
+    assert all(labels[index[n]] == row[index[n]] for n in names[:4])
+
+
+@pytest.mark.skipif(not (ROOT.parent / 'shared' / 'data' / 'opensim_walking5.c3d').is_file(),
+                    reason='the measured trial opensim_walking5.c3d is absent')
+def test_a_rigid_body_fitted_in_full_takes_its_points_from_a_body_of_two_labels():
+    """
+    walking5: the left foot's LMT1 and LMT2 (their one distance, 98 mm, near the PSIS
+    markers' 100 mm) carried onto RPSI and LPSI, the pelvis unlabelled: the pelvis's four
+    markers fit its shape and take the points; the foot loses its labels.
+    """
+    names = ['RASI', 'LASI', 'RPSI', 'LPSI']
+    lab, pts, row = measured_frame('walking5_clusters_calibrated.yaml', 'walking5_node.yaml',
+                                   'opensim_walking5.c3d', names)
+    index = {n: i for i, n in enumerate(lab.model.marker_names)}
+    labels = np.full(lab.model.n_markers, -1)
+    labels[index['LMT1']], labels[index['LMT2']] = row[index['LPSI']], row[index['RPSI']]
+    lab._reclaim(labels, pts)
+    assert [labels[index[n]] for n in names] == [row[index[n]] for n in names]
+    assert labels[index['LMT1']] < 0 and labels[index['LMT2']] < 0
+    assert lab.relabelled == 2
+
+
 def test_cloud_checks_and_a_refused_cloud_changes_nothing(chain):
     model, params, t, markers = chain
     cl, _ = clouds(markers[:12], np.random.default_rng(6))
