@@ -15,7 +15,8 @@ seeded:
 Printed per trial: repair: swaps undone within 2 frames (labels right from the swap's
 second frame at the latest to its end) and at once, markers relabelled, whether the clean
 trial's outputs are bit for bit those of ``input.labelling off``; full: markers labelled
-right (of the markers in the clouds), ghosts rejected, points right (both), frames with
+right (of the markers in the clouds; beside it the share a causal labeller could place,
+`placeable`), ghosts rejected, points right (both), frames with
 every point right, consistent-output position error (mm, median / p99 / max) against the
 labelled run of the same occluded markers on the frames labelled right, the counters, and
 the step time ratio to the labelled step (mean wall time of `Pipeline.push`), and to the
@@ -197,8 +198,10 @@ def bench_full(label, model, params, t, markers, rng, ghosts):
                 errors.append(np.nanmax(np.linalg.norm(out[k] - ref[k], axis=1)))
     e = 1e3 * np.array(errors) if errors else np.array([np.nan])
     c = pipe.labeller.counts()
+    bound = placeable(model, occ, params['labelling.distance_tolerance'])
     print(f'| {label} | full, {"0-5" if ghosts is None else ghosts} ghosts | markers right '
-          f'{100 * marker_ok / max(marker_n, 1):.2f} %, ghosts rejected '
+          f'{100 * marker_ok / max(marker_n, 1):.2f} % (placeable {100 * bound:.2f} %), '
+          f'ghosts rejected '
           f'{100 * ghost_ok / max(ghost_n, 1):.2f} %, points right '
           f'{100 * (marker_ok + ghost_ok) / max(marker_n + ghost_n, 1):.2f} % | frames right '
           f'{100 * len(right_frames) / len(t):.1f} % | error mm: {np.median(e):.3g} / '
@@ -206,6 +209,31 @@ def bench_full(label, model, params, t, markers, rng, ghosts):
           f'{c["relabelled"]}, reacquisitions {c["reacquisitions"]} | step '
           f'x{full_time / base_time:.2f} ({1e3 * full_time:.2f} ms; labelling '
           f'{1e3 * pipe.labelling_s / len(t):.2f} ms, {share(pipe, full_time, t)}) |')
+
+
+def placeable(model, occ, tol):
+    """
+    Share of the marker samples a causal labeller could place: a body (component) with a
+    rigid body's worth of markers seen, or one fewer beside such a body (their shared
+    joint centre), or a marker seen without a gap since it was so placed. The rest (a
+    marker seen alone or in twos on its body, as a subject walks in) no frame so far
+    tells apart.
+    """
+    from kc_ros.core.shape_match import MarkerDistances
+    g = MarkerDistances(model, tol)
+    seen = np.isfinite(occ[:, :, :model.dimension]).all(axis=2)
+    dim, n_c = model.dimension, len(g.components)
+    shared = [{int(j) for body in bodies for j in body[2]} for bodies in g.shapes]
+    near = [[o for o in range(n_c) if o != c and shared[c] & shared[o]] for c in range(n_c)]
+    det = np.zeros_like(seen)
+    for k in range(len(seen)):
+        count = [int(seen[k, g.components[c]].sum()) for c in range(n_c)]
+        for c in range(n_c):
+            ok = count[c] >= dim or count[c] == dim - 1 and any(count[o] >= dim
+                                                                for o in near[c])
+            for i in g.components[c]:
+                det[k, i] = seen[k, i] and (ok or k > 0 and det[k - 1, i])
+    return det.sum() / max(seen.sum(), 1)
 
 
 def share(pipe, step, t):
