@@ -104,33 +104,37 @@ class CloudPlacement:
         distances; a rigid fit of all of another body's markers is the stronger evidence).
         """
         g = self.graph
-        comp_of = g.component_of
         on = labels >= 0
-        strength = np.bincount(comp_of[on], minlength=len(g.components))
+        strength = self._label_counts(labels)
         holder = np.full(len(pts), -1)
-        holder[labels[on]] = comp_of[on]
+        holder[labels[on]] = g.component_of[on]
         weak = (holder >= 0) & (strength[np.maximum(holder, 0)] < self.dim)
         if not weak.any():
             return
+        where = np.full((self.model.n_markers, self.dim), np.nan)   # a search from nothing
         for c, markers in enumerate(g.components):
             if len(markers) <= self.dim or strength[c] or g.budget <= 0:
                 continue
             free = (holder < 0) | weak
             if free.sum() <= self.dim:
                 return
-            where = np.full((self.model.n_markers, self.dim), np.nan)
             found = g.search(c, pts, free, where)
             if len(found) <= self.dim or not weak[list(found.values())].any():
                 continue
             for k in {int(holder[u]) for u in found.values() if holder[u] >= 0}:
                 lost = g.components[k]
                 self.relabelled += int((labels[lost] >= 0).sum())
-                holder[np.isin(holder, [k])] = -1
+                holder[holder == k] = -1
                 labels[lost] = -1
                 weak[holder < 0] = False
             for i, u in found.items():
                 labels[i], holder[u] = u, c
             strength[c] = len(found)
+
+    def _label_counts(self, labels):
+        """Markers labelled per component (markers of no component left out)."""
+        comp = self.graph.component_of[(labels >= 0) & (self.graph.component_of >= 0)]
+        return np.bincount(comp, minlength=len(self.graph.components))
 
     def _joint_conflicts(self, labels, pts):
         """
@@ -142,15 +146,17 @@ class CloudPlacement:
         where = np.full((self.model.n_markers, self.dim), np.nan)
         on = labels >= 0
         where[on] = pts[labels[on]]
-        placed = [c for c in range(len(g.components)) if on[g.components[c]].any()]
+        count = self._label_counts(labels)
+        placed = [int(c) for c in np.flatnonzero(count)]
+        if len(placed) < 2:
+            return
         every = g.joints(where)
 
         def holds(c, joints):
             return g.shape_error(c, where, joints, CONFLICT_SLACK)[0] is not None
 
-        count = {c: int(on[g.components[c]].sum()) for c in placed}
         far = (CONFLICT_SLACK * JOINT_TOLERANCES * g.tol) ** 2
-        if len(placed) < 2 or not any(
+        if not any(
                 ((p - q) ** 2).sum() > far for v in every.values()
                 for a, (_, p) in enumerate(v) for _, q in v[a + 1:]) and all(
                 holds(c, every) for c in placed if count[c] < self.dim):
@@ -162,7 +168,7 @@ class CloudPlacement:
             c = next((k for k in todo if joins[k] & set(kept)), todo[0])
             todo.remove(c)
             if not holds(c, g.joints(trusted)):
-                self.relabelled += count[c]
+                self.relabelled += int(count[c])
                 labels[g.components[c]] = -1
                 where[g.components[c]] = np.nan
                 continue

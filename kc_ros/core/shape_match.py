@@ -316,7 +316,10 @@ class _Search:
         self.allowed, self.order_by = allowed, order_by
         self.assigned = {}
         self.sole = set()     # markers whose one placed neighbour leaves them one point
-        self.density = None
+        # free points per unit of the cloud's bounding box (`_by_chance`)
+        extent = np.maximum(np.ptp(cloud, axis=0), graph.tol) if len(cloud) \
+            else np.ones(graph.dim)
+        self.density = int(free.sum()) / float(np.prod(extent))
         self.best_key, self.best_assignment = (0, 0.0), {}
         self.nodes = 0
         self.limit = min(SEARCH_BUDGET, graph.budget)
@@ -367,10 +370,6 @@ class _Search:
     def _by_chance(self, length, tol):
         """Free points expected within ``tol`` of a distance ``length`` from a point by chance
         (the cloud's free points spread over the cloud's bounding box)."""
-        if self.density is None:
-            extent = np.maximum(np.ptp(self.cloud, axis=0), self.g.tol) if len(self.cloud) \
-                else np.ones(self.g.dim)
-            self.density = int(self.free.sum()) / float(np.prod(extent))
         shell = (4.0 * np.pi * length ** 2 if self.g.dim == 3 else 2.0 * np.pi * length) \
             * 2.0 * tol
         return self.density * shell
