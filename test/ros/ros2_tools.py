@@ -1,5 +1,6 @@
 """
-What the tests of the real ROS 2 tools share: the reason to skip, a package prefix, domains.
+What the tests of the real ROS 2 tools share: the reason to skip, a package prefix, domains
+(and, for every test of a live graph, `call_answered`).
 
 The ``ros2`` command line and ``launch``/``launch_ros`` are not on PyPI; tools/test.sh
 adds them from ../shared/ros2 (``bash ../shared/ros2/setup.sh .venv``) and tools/env.sh
@@ -261,3 +262,20 @@ class Launch:
         except ProcessLookupError:
             pass
         self.proc.wait(timeout=30.0)
+
+
+def call_answered(client, request, spin_until, timeout=10.0, attempts=3):
+    """
+    The response to ``request`` on a ready service ``client``, asked again where unanswered.
+
+    A ready service has matched our requests, not yet always our side of its responses (DDS
+    discovers the two topics apart): a request answered into the void is sent again, as a
+    client that waits for its answer would. ``spin_until(condition, timeout)`` spins the
+    client's node and says whether ``condition()`` came true in time.
+    """
+    for _ in range(attempts):
+        future = client.call_async(request)
+        if spin_until(future.done, timeout):
+            return future.result()
+        client.remove_pending_request(future)
+    raise AssertionError(f'{client.srv_name}: no answer to {attempts} requests of {timeout} s')

@@ -16,8 +16,8 @@ from rcl_interfaces.srv import GetParameters
 import yaml
 
 from kc_ros.core.errors import ParamError
-from ros2_tools import (check_fourbar_outputs, fourbar_markers, Launch, make_prefix, MISSING,
-                        new_domain, ros_env, Side, warm_kernels)
+from ros2_tools import (call_answered, check_fourbar_outputs, fourbar_markers, Launch,
+                        make_prefix, MISSING, new_domain, ros_env, Side, warm_kernels)
 
 pytestmark = [pytest.mark.skipif(MISSING is not None, reason=MISSING or ''),
               # lark (under rosidl and launch) imports the deprecated sre_parse
@@ -124,12 +124,8 @@ def test_two_subjects_through_ros2_launch(tmp_path):
 def get_parameters(side, node, names, timeout=10.0):
     client = side.node.create_client(GetParameters, f'{node}/get_parameters')
     assert side.spin_until(client.service_is_ready, timeout), f'{node}: no parameter service'
-    for _ in range(3):     # unanswered (the response topic not matched yet): ask again
-        future = client.call_async(GetParameters.Request(names=names))
-        if side.spin_until(future.done, timeout):
-            return [v.string_value for v in future.result().values]
-        client.remove_pending_request(future)
-    raise AssertionError(f'{node}: no answer to 3 requests')
+    answer = call_answered(client, GetParameters.Request(names=names), side.spin_until, timeout)
+    return [v.string_value for v in answer.values]
 
 
 # -- the argument handling, without a graph ------------------------------------------------

@@ -38,6 +38,7 @@ from kc_ros.core.errors import FrameError
 from kc_ros.core.params import SPEC
 from kc_ros.ros.conversions import (cloud_from_points, estimate_arrays_from_trajectory,
                                     markers_from_cloud, stamp_from_ns, stamp_to_ns, stamp_to_sec)
+from ros2_tools import call_answered
 
 # lark (under rosidl type support) imports the deprecated sre_parse/sre_constants
 pytestmark = pytest.mark.filterwarnings(
@@ -215,11 +216,13 @@ class Graph:
             if time.monotonic() > deadline:
                 if not fail:
                     return False
-                tail = '' if self.proc is None else \
-                    f'; node stderr:\n{self.proc.stderr()[-3000:]}'
-                raise AssertionError(f'timed out after {timeout} s waiting for {what}{tail}')
+                raise AssertionError(f'timed out after {timeout} s waiting for {what}'
+                                     f'{self._stderr_tail()}')
             self.executor.spin_once(timeout_sec=0.02)
         return True
+
+    def _stderr_tail(self):
+        return '' if self.proc is None else f'; node stderr:\n{self.proc.stderr()[-3000:]}'
 
     def connect(self, timeout=30.0):
         """Wait until the node's endpoints and services match ours."""
@@ -271,17 +274,12 @@ class Graph:
         raise AssertionError(f'{key} did not increase within {timeout} s')
 
     def call(self, client, request, timeout=10.0, attempts=3):
-        # A ready service has matched our requests, not yet always our side of its
-        # responses (DDS discovers the two topics apart): unanswered, the request is sent
-        # again.
-        for _ in range(attempts - 1):
-            future = client.call_async(request)
-            if self.spin_until(future.done, timeout, client.srv_name, fail=False):
-                return future.result()
-            client.remove_pending_request(future)
-        future = client.call_async(request)
-        self.spin_until(future.done, timeout, f'{client.srv_name}')
-        return future.result()
+        """`ros2_tools.call_answered`, the node's stderr with the failure."""
+        try:
+            return call_answered(client, request, lambda done, t: self.spin_until(
+                done, t, client.srv_name, fail=False), timeout, attempts)
+        except AssertionError as e:
+            raise AssertionError(f'{e}{self._stderr_tail()}') from None
 
     def set_params(self, values):
         """SetParameters on the node; return the list of SetParametersResult."""

@@ -15,6 +15,7 @@ from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rcl_interfaces.srv import GetParameters
 
+from ros2_tools import call_answered
 from test_node import NodeProcess, new_domain, PARAMS_FILE, ROOT
 
 FOURBAR = ROOT / 'config' / 'fourbar.yaml'
@@ -50,16 +51,10 @@ class Side:
     def get(self, node_name, names, attempts=4):
         client = self.node.create_client(GetParameters, f'{node_name}/get_parameters')
         self.wait_for(client.service_is_ready, f'{node_name}/get_parameters')
-        # A ready service has matched our requests, not yet always our side of its
-        # responses (DDS discovers the two topics apart): a request answered into the void
-        # is sent again, as a client that waits for its answer would.
-        for _ in range(attempts):
-            future = client.call_async(GetParameters.Request(names=names))
-            if self.wait_for(future.done, 'get_parameters', timeout=10.0, fail=False):
-                return [parameter_value_to_python(v) for v in future.result().values]
-            client.remove_pending_request(future)
-        raise AssertionError(f'no answer from {node_name}/get_parameters in {attempts} '
-                             'requests of 10 s')
+        answer = call_answered(client, GetParameters.Request(names=names), lambda done, t:
+                               self.wait_for(done, 'get_parameters', t, fail=False), 10.0,
+                               attempts)
+        return [parameter_value_to_python(v) for v in answer.values]
 
     def endpoints(self, topic, subscriptions):
         info = self.node.get_subscriptions_info_by_topic if subscriptions else \
