@@ -197,8 +197,8 @@ class CloudPlacement:
             return
         where = np.full((n, self.dim), np.nan)
         where[labels >= 0] = pts[labels[labels >= 0]]
-        todo = [c for c in range(len(g.components))
-                if (labels[g.components[c]] < 0).any()]
+        todo = [c for c in range(len(g.components)) if (labels[g.components[c]] < 0).any()
+                and not nothing_to_find(g, c, pts, free, where)]
         if not todo:
             return
         d = np.linalg.norm(pts[None, :, :] - np.nan_to_num(P)[:, None, :], axis=2)
@@ -321,3 +321,24 @@ class CloudPlacement:
             return {}
         self.relabelled += int((labels[markers] != saved[0][markers]).sum())
         return alone
+
+
+def nothing_to_find(graph, comp, cloud, free, where):
+    """
+    No free point can be any unplaced marker of ``comp`` (`MarkerDistances` ``graph``):
+    each has a distance to a marker (or fixed point) placed, and no free point lies at it
+    (`MarkerDistances.search` finds nothing there, however it goes).
+    """
+    pts = cloud[free]
+    for i in graph.components[comp]:
+        if np.isfinite(where[i]).all():
+            continue
+        others, lengths = graph.neighbours[i]
+        pos = graph._positions(others, where)
+        ok = np.isfinite(pos).all(axis=1)
+        if not ok.any():
+            return False
+        e = np.abs(np.linalg.norm(pts[:, None, :] - pos[ok][None], axis=2) - lengths[ok])
+        if (e <= graph.tols[i][ok]).all(axis=1).any():
+            return False
+    return True

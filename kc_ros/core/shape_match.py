@@ -97,6 +97,7 @@ class MarkerDistances:
         for c, g in enumerate(self.components):
             self.component_of[g] = c
         self.shapes = self._body_shapes(model)
+        self._fits = {}      # (component, body) -> (its markers' positions, joints moved)
 
     def _body_shapes(self, model):
         """
@@ -182,11 +183,18 @@ class MarkerDistances:
         for comp, bodies in enumerate(self.shapes):
             if comp == skip:
                 continue
-            for markers, rows, jidx, jrows in bodies:
+            for b, (markers, rows, jidx, jrows) in enumerate(bodies):
                 ok = np.isfinite(where[markers]).all(axis=1)
                 if ok.sum() < self.dim or not len(jidx):
                     continue
-                moved = rigid_fit(rows[ok], where[markers[ok]], jrows)[1]
+                # the body's last fit, where its markers have not moved since (a frame's
+                # searches ask again after each body placed)
+                key = where[markers].tobytes()
+                last = self._fits.get((comp, b))
+                if last is None or last[0] != key:
+                    last = self._fits[(comp, b)] = (
+                        key, rigid_fit(rows[ok], where[markers[ok]], jrows)[1])
+                moved = last[1]
                 for j, p in zip(jidx, moved):
                     out.setdefault(int(j), []).append((comp, p))
         return out

@@ -252,6 +252,40 @@ def test_a_rigid_body_fitted_in_full_takes_its_points_from_a_body_of_two_labels(
     assert lab.relabelled == 2
 
 
+def test_nothing_to_find_only_where_the_search_finds_nothing(chain):
+    """
+    `labelling_place.nothing_to_find` (the labeller skips those searches) against the
+    search itself: over clouds of a body's remaining markers, some occluded, and ghosts,
+    it holds only where the search places nothing, and never while a marker is there.
+    """
+    from kc_ros.core.labelling_place import nothing_to_find
+    from kc_ros.core.shape_match import MarkerDistances
+    model, params, t, markers = chain
+    g = MarkerDistances(model, params['labelling.distance_tolerance'])
+    rng = np.random.default_rng(9)
+    low, high = np.nanmin(markers, axis=(0, 1)), np.nanmax(markers, axis=(0, 1))
+    said = 0
+    for trial in range(60):
+        k = int(rng.integers(len(t)))
+        c = int(rng.integers(len(g.components)))
+        body = g.components[c]
+        placed = rng.random(len(body)) < 0.6
+        placed[0] = True
+        where = np.full((model.n_markers, 3), np.nan)
+        where[body[placed]] = markers[k, body[placed]]
+        shown = body[~placed][rng.random(int((~placed).sum())) < 0.3]
+        cloud = np.vstack([markers[k, shown], rng.uniform(low, high, (5, 3))])
+        free = np.ones(len(cloud), bool)
+        nothing = nothing_to_find(g, c, cloud, free, where)
+        if len(shown):
+            assert not nothing, trial
+        if nothing:
+            said += 1
+            g.budget = 6000
+            assert g.search(c, cloud, free, where) == {}, trial
+    assert said >= 10, said
+
+
 def test_cloud_checks_and_a_refused_cloud_changes_nothing(chain):
     model, params, t, markers = chain
     cl, _ = clouds(markers[:12], np.random.default_rng(6))
