@@ -98,6 +98,15 @@ class MarkerDistances:
             self.component_of[g] = c
         self.shapes = self._body_shapes(model)
         self._fits = {}      # (component, body) -> (its markers' positions, joints moved)
+        # Per marker: the other ends of its distances, and minus the number of its
+        # component's distances that match one of its own (`search`'s order).
+        self._near = [{int(o) for o in others} for others, _ in self.neighbours]
+        self._alike = np.zeros(n_m, int)
+        for comp in self.components:
+            lengths = self._length[np.isin(self._owner, comp)]
+            for i in comp:
+                self._alike[i] = -int((np.abs(lengths[None, :] - self.neighbours[i][1][:, None])
+                                       <= self.tol).sum())
 
     def _body_shapes(self, model):
         """
@@ -289,21 +298,19 @@ class MarkerDistances:
         # Next: the marker with most distances to those placed or before it, then the one
         # whose distances are least alike the component's others (a ring of markers at
         # equal distances matches itself turned: it goes last).
-        lengths = self._length[np.isin(self._owner, markers)]
-        alike = {i: -int((np.abs(lengths[None, :] - self.neighbours[i][1][:, None])
-                          <= self.tol).sum()) for i in todo}
+        known = {i: len(self._near[i] & placed) for i in todo}
         while rest:
-            known = placed | set(order)
-            best = max(sorted(rest), key=lambda i: (
-                np.isin(self.neighbours[i][0], list(known)).sum(), len(self.neighbours[i][0]),
-                alike[i]))
+            best = max(sorted(rest),
+                       key=lambda i: (known[i], len(self._near[i]), self._alike[i]))
             order.append(best)
             rest.discard(best)
+            for i in rest:
+                known[i] += best in self._near[i]
         anchored = len(placed) > len(self.fixed) or any(
             (self.neighbours[i][0] >= self.n_markers).any() for i in todo)
         others = {j: [e for e in v if e[0] != comp] for j, v in (joints or {}).items()}
         shared = any(others.get(int(j)) for body in self.shapes[comp] for j in body[2])
-        state = _Search(self, order, cloud, free, where.copy(), allowed, order_by, others)
+        state = _Search(self, order, cloud, free, where, allowed, order_by, others)
         # From nothing, a chance match of a few distances among many points is likely: a
         # rigid body's worth of markers and one more (every marker of a smaller body); with
         # points it shares with bodies placed, that fit (`shape_error`) holds fewer.
@@ -320,7 +327,9 @@ class _Search:
 
     def __init__(self, graph, order, cloud, free, where, allowed, order_by, joints):
         self.g, self.order, self.cloud = graph, order, cloud
-        self.free, self.where, self.joints = free.copy(), where, joints
+        # the markers' positions then the fixed points', as the distances' other ends count
+        self.ends = np.vstack([where, graph.fixed])
+        self.free, self.where, self.joints = free.copy(), self.ends[:len(where)], joints
         self.allowed, self.order_by = allowed, order_by
         self.assigned = {}
         self.sole = set()     # markers whose one placed neighbour leaves them one point
@@ -342,7 +351,7 @@ class _Search:
             return
         i = self.order[depth]
         others, lengths = self.g.neighbours[i]
-        pos = self.g._positions(others, self.where)
+        pos = self.ends[others]
         ok = np.isfinite(pos).all(axis=1)
         cand = self.free.copy()
         if self.allowed is not None:
