@@ -232,15 +232,21 @@ class Labeller(CloudPlacement):
             if not np.isfinite(out[i]).all():
                 continue       # already moved
             best = None
-            for j in np.flatnonzero(usable):
-                if j == i or not np.linalg.norm(out[i] - P[j]) < np.linalg.norm(out[i] - P[i]):
+            own = np.linalg.norm(out[i] - P[i])
+            # j predicted: i's point is nearer j's prediction; j new (seen, no prediction):
+            # j's point is nearer i's
+            for j in np.flatnonzero(usable | seen):
+                if j == i or not (np.linalg.norm(out[i] - P[j]) < own if usable[j]
+                                  else np.linalg.norm(out[j] - P[i]) < own):
                     continue
-                old = self._cost((i, j), out, P, cap)
+                old, old_missing = self._cost((i, j), out, P, cap)
                 new_x = out.copy()
                 new_x[[i, j]] = out[[j, i]]
-                new = self._cost((i, j), new_x, P, cap)
-                if new <= self.ratio * old and old - new >= self.margin and \
-                        (best is None or new < best[1]):
+                new, new_missing = self._cost((i, j), new_x, P, cap)
+                # the ratio of what the points measure (a marker missing either way,
+                # one for the other, is no evidence), the margin of all
+                if new - new_missing <= self.ratio * (old - old_missing) and \
+                        old - new >= self.margin and (best is None or new < best[1]):
                     best = (j, new, new_x)
             if best is not None:
                 j, _, out = best
@@ -255,20 +261,25 @@ class Labeller(CloudPlacement):
         return result
 
     def _cost(self, which, X, P, cap):
-        """Metres: prediction distance (gated; a missing marker costs its gate) + distances."""
-        total = 0.0
+        """
+        Metres: prediction distance (gated) + distances; and the part of it that is the
+        gates of the markers missing (a missing marker costs its gate).
+        """
+        total = missing = 0.0
         for k in which:
             if not np.isfinite(X[k]).all():
                 total += cap[k]
+                missing += cap[k]
                 continue
-            total += min(float(np.linalg.norm(X[k] - P[k])), cap[k])
+            if np.isfinite(P[k]).all():     # no prediction: the same either way, nothing
+                total += min(float(np.linalg.norm(X[k] - P[k])), cap[k])
             others, lengths = self.graph.neighbours[k]
             pos = self.graph._positions(others, X)
             ok = np.isfinite(pos).all(axis=1)
             if ok.any():
                 e = np.abs(np.linalg.norm(pos[ok] - X[k], axis=1) - lengths[ok])
                 total += float(np.minimum(e, 5.0 * self.tol).mean())
-        return total
+        return total, missing
 
     def _full(self, t, markers, track, t_accepted):
         model, dim, n = self.model, self.dim, self.model.n_markers

@@ -332,6 +332,40 @@ def test_repair_swaps_back_exchanged_labels(chain):
     assert pipe.labeller.relabelled >= 2 * sum(e[1] for e in events)
 
 
+def test_repair_gives_back_a_point_taken_by_a_marker_seen_for_the_first_time(chain):
+    """
+    A marker of a body never seen before (no prediction) appears with the label of a
+    marker of another body (their points exchanged for 6 frames): its point is where the
+    other is predicted, and the other's point is far from it: swapped back at once. And a
+    marker's point given to the label of an occluded marker of its body, with one other
+    marker of the body seen, at distances alike from both (the distances cannot tell):
+    the prediction gives it back (the two gates of the marker missing, one either way, are
+    no evidence).
+    """
+    model, params, t, markers = chain
+    i, j = body_markers(model, 'body1')[2], body_markers(model, 'body3')[4]
+    first = markers.copy()
+    first[:, body_markers(model, 'body3')] = np.nan
+    first[30:, j] = markers[30:, j]
+    swapped = first.copy()
+    swapped[30:36, [i, j]] = first[30:36, [j, i]]
+    _, labels, _ = push_all(model, params, t, swapped, 'repair')
+    assert all(labels[f][i] == j and labels[f][j] == i for f in range(30, 36))
+    body = body_markers(model, 'body2')
+    x = markers[30]
+
+    def alike(a, b, d):
+        return abs(np.linalg.norm(x[d] - x[a]) - np.linalg.norm(x[d] - x[b]))
+    a, b, d = min(((a, b, d) for a in body for b in body for d in body
+                   if len({a, b, d}) == 3), key=lambda m: alike(*m))
+    assert alike(a, b, d) < 1e-3
+    occluded = markers.copy()
+    occluded[25:40, [m for m in body if m not in (b, d)]] = np.nan
+    occluded[30:36, b], occluded[30:36, a] = np.nan, markers[30:36, b]
+    _, labels, _ = push_all(model, params, t, occluded, 'repair')
+    assert all(labels[f][b] == a for f in range(30, 36))
+
+
 def test_repair_acts_in_run_and_step_as_in_push(chain):
     """The compiled routes of `Pipeline.run` and `step` must not skip the labelling."""
     model, params, t, markers = chain
