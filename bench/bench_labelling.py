@@ -13,7 +13,8 @@ seeded:
   occlusions of 1-30 frames of random markers, about 10 % of the marker samples.
 
 Printed per trial: repair: swaps undone within 2 frames (labels right from the swap's
-second frame at the latest to its end) and at once, markers relabelled, whether the clean
+second frame at the latest to its end, frames where both markers are occluded counting as
+right) and at once, markers relabelled, whether the clean
 trial's outputs are bit for bit those of ``input.labelling off``; full: markers labelled
 right (of the markers in the clouds; beside it the share a causal labeller could place,
 `placeable`), ghosts rejected, points right (both), frames with
@@ -163,7 +164,9 @@ def bench_repair(label, model, params, t, markers, rng):
     undone = at_once = 0
     for k, length, i, j in events:
         # the input's row j holds marker i's point: labelled right, marker i takes row j
-        right = [labels[f][i] == j and labels[f][j] == i for f in range(k, k + length)]
+        # (frames where both are occluded have nothing to undo)
+        right = [labels[f][i] == j and labels[f][j] == i
+                 or not np.isfinite(markers[f, [i, j]]).any() for f in range(k, k + length)]
         at_once += all(right)
         undone += all(right[1:]) and (right[0] or length == 1 or right[1])
     n = max(len(events), 1)
