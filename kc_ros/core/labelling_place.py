@@ -14,9 +14,9 @@ After the gated assignment on the predictions (`kc_ros.core.labelling`):
   exchanged within a body fail each other; in a body of three markers, two exchanged
   with the third occluded hold the distances the labels as given would: they lose
   their points).
-* the reclaim: a body of more markers than a rigid body's worth, none labelled, whose
-  distances fit in full (a proper rigid motion) on points the prediction gave to bodies
-  of fewer than a rigid body's worth of labels takes them (those bodies lose theirs);
+* the reclaim: a body of more markers than a rigid body's worth whose distances fit
+  beyond a rigid body's worth (with its markers labelled) on points the prediction gave
+  to bodies of fewer than a rigid body's worth of labels takes them (those lose theirs);
 * the joint check: where bodies' shared points disagree (`CONFLICT_SLACK` times the
   placement's tolerance), the bodies are kept grown from the one with most labels,
   joined ones first, each where its shape holds with the shared points of those kept;
@@ -97,11 +97,12 @@ class CloudPlacement:
 
     def _reclaim(self, labels, pts):
         """
-        A body of more markers than a rigid body's worth, none labelled, that its distances
-        alone fit in full (a proper rigid motion) on points the prediction gave to bodies
-        of fewer than a rigid body's worth of markers: it takes them, and those bodies
-        lose their labels (a body the prediction carries on the wrong points holds its few
-        distances; a rigid fit of all of another body's markers is the stronger evidence).
+        A body of more markers than a rigid body's worth, not all labelled, that its
+        distances fit beyond a rigid body's worth (with its markers labelled) on points the
+        prediction gave to other bodies of fewer than a rigid body's worth of markers: it
+        takes them, and those bodies lose their labels (a body the prediction carries on
+        the wrong points holds its few distances; a rigid fit of more markers of another
+        body is the stronger evidence).
         """
         g = self.graph
         on = labels >= 0
@@ -111,15 +112,18 @@ class CloudPlacement:
         weak = (holder >= 0) & (strength[np.maximum(holder, 0)] < self.dim)
         if not weak.any():
             return
-        where = np.full((self.model.n_markers, self.dim), np.nan)   # a search from nothing
         for c, markers in enumerate(g.components):
-            if len(markers) <= self.dim or strength[c] or g.budget <= 0:
+            if len(markers) <= self.dim or strength[c] == len(markers) or g.budget <= 0:
                 continue
-            free = (holder < 0) | weak
-            if free.sum() <= self.dim:
-                return
+            others = weak & (holder != c)
+            free = (holder < 0) | others
+            if not others.any() or free.sum() + strength[c] <= self.dim:
+                continue
+            where = np.full((self.model.n_markers, self.dim), np.nan)
+            mine = markers[labels[markers] >= 0]
+            where[mine] = pts[labels[mine]]
             found = g.search(c, pts, free, where)
-            if len(found) <= self.dim or not weak[list(found.values())].any():
+            if strength[c] + len(found) <= self.dim or not others[list(found.values())].any():
                 continue
             for k in {int(holder[u]) for u in found.values() if holder[u] >= 0}:
                 lost = g.components[k]
@@ -129,7 +133,7 @@ class CloudPlacement:
                 weak[holder < 0] = False
             for i, u in found.items():
                 labels[i], holder[u] = u, c
-            strength[c] = len(found)
+            strength[c] += len(found)
 
     def _label_counts(self, labels):
         """Markers labelled per component (markers of no component left out)."""

@@ -237,8 +237,9 @@ def test_a_body_carried_onto_a_body_alike_by_the_prediction_loses_its_labels():
 def test_a_rigid_body_fitted_in_full_takes_its_points_from_a_body_of_two_labels():
     """
     walking5: the left foot's LMT1 and LMT2 (their one distance, 98 mm, near the PSIS
-    markers' 100 mm) carried onto RPSI and LPSI, the pelvis unlabelled: the pelvis's four
-    markers fit its shape and take the points; the foot loses its labels.
+    markers' 100 mm) carried onto RPSI and LPSI, the pelvis unlabelled (or its two ASIS
+    markers labelled): the pelvis's four markers fit its shape and take the points; the
+    foot loses its labels.
     """
     names = ['RASI', 'LASI', 'RPSI', 'LPSI']
     lab, pts, row = measured_frame('walking5_clusters_calibrated.yaml', 'walking5_node.yaml',
@@ -250,6 +251,13 @@ def test_a_rigid_body_fitted_in_full_takes_its_points_from_a_body_of_two_labels(
     assert [labels[index[n]] for n in names] == [row[index[n]] for n in names]
     assert labels[index['LMT1']] < 0 and labels[index['LMT2']] < 0
     assert lab.relabelled == 2
+    # the pelvis's ASIS markers labelled already: it takes the two others the same way
+    labels[:] = -1
+    labels[index['RASI']], labels[index['LASI']] = row[index['RASI']], row[index['LASI']]
+    labels[index['LMT1']], labels[index['LMT2']] = row[index['LPSI']], row[index['RPSI']]
+    lab._reclaim(labels, pts)
+    assert [labels[index[n]] for n in names] == [row[index[n]] for n in names]
+    assert labels[index['LMT1']] < 0 and labels[index['LMT2']] < 0
 
 
 def test_nothing_to_find_only_where_the_search_finds_nothing(chain):
