@@ -156,8 +156,8 @@ class CloudPlacement:
             return
         every = g.joints(where)
 
-        def holds(c, joints):
-            return g.shape_error(c, where, joints, CONFLICT_SLACK)[0] is not None
+        def holds(c, joints):     # a rigid body's worth of points fits too: as a triangle
+            return g.shape_error(c, where, joints, CONFLICT_SLACK, self.dim - 1)[0] is not None
 
         far = (CONFLICT_SLACK * JOINT_TOLERANCES * g.tol) ** 2
         if not any(

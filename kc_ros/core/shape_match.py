@@ -216,7 +216,7 @@ class MarkerDistances:
         pos[~m] = self.fixed[others[~m] - self.n_markers]
         return pos
 
-    def shape_error(self, comp, where, joints, slack=1.0):
+    def shape_error(self, comp, where, joints, slack=1.0, least=None):
         """
         Squared error (m^2) of the component's calibrated bodies at their points, and the
         markers that the bodies' shapes hold with the points other bodies placed.
@@ -225,8 +225,8 @@ class MarkerDistances:
         bodies (``joints``). Returns (None, ...) where a body's shape fits its markers only
         mirrored, or a shared point lies farther than `JOINT_TOLERANCES` tolerances from
         the other's. A body with too few markers for a fit of its own is fitted with the
-        shared points: its markers are then held if that fit is as close. ``slack``: the
-        tolerances times this.
+        shared points (more than ``least`` points, default ``dim``): its markers are then
+        held if that fit is as close. ``slack``: the tolerances times this.
         """
         total, held = 0.0, set()
         for markers, rows, jidx, jrows in self.shapes[comp]:
@@ -247,7 +247,7 @@ class MarkerDistances:
                     total += e2
                 if known:
                     held.update(int(i) for i in markers[ok])
-            elif ok.sum() + len(known) > self.dim:
+            elif ok.sum() + len(known) > (self.dim if least is None else least):
                 shape = np.vstack([rows[ok], jrows[[k for k, _ in known]]])
                 pts = np.vstack([where[markers[ok]], [p for _, p in known]])
                 rms = rigid_fit(shape, pts)[0]

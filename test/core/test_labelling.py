@@ -234,6 +234,32 @@ def test_a_body_carried_onto_a_body_alike_by_the_prediction_loses_its_labels():
 
 @pytest.mark.skipif(not (ROOT.parent / 'shared' / 'data' / 'opensim_walking5.c3d').is_file(),
                     reason='the measured trial opensim_walking5.c3d is absent')
+def test_one_label_its_joint_centres_disagree_with_is_dropped():
+    """
+    walking5: the left thigh and foot labelled right place the left shank's knee and ankle
+    centres; the shank's one label, LTB1, on the right shank's RTB2 (the same cluster): a
+    point and the two centres are a triangle the shank's shape does not make, and the
+    label is dropped; LTB1 on its own point is kept.
+    """
+    names = ['LTH1', 'LTH2', 'LTH3', 'LCAL', 'LMT1', 'LMT2', 'LTB1', 'RTB2']
+    lab, pts, row = measured_frame('walking5_clusters_calibrated.yaml', 'walking5_node.yaml',
+                                   'opensim_walking5.c3d', names)
+    index = {n: i for i, n in enumerate(lab.model.marker_names)}
+    labels = np.full(lab.model.n_markers, -1)
+    for n in names[:6]:
+        labels[index[n]] = row[index[n]]
+    labels[index['LTB1']] = row[index['LTB1']]
+    right = labels.copy()
+    lab._joint_conflicts(labels, pts)
+    assert np.array_equal(labels, right)
+    labels[index['LTB1']] = row[index['RTB2']]
+    lab._joint_conflicts(labels, pts)
+    assert labels[index['LTB1']] < 0
+    assert all(labels[index[n]] == row[index[n]] for n in names[:6])
+
+
+@pytest.mark.skipif(not (ROOT.parent / 'shared' / 'data' / 'opensim_walking5.c3d').is_file(),
+                    reason='the measured trial opensim_walking5.c3d is absent')
 def test_a_rigid_body_fitted_in_full_takes_its_points_from_a_body_of_two_labels():
     """
     walking5: the left foot's LMT1 and LMT2 (their one distance, 98 mm, near the PSIS
