@@ -197,8 +197,10 @@ def bench_full(label, model, params, t, markers, rng, ghosts):
         ghost_n += int((who < 0).sum())
         if ok.all():
             right_frames.append(k)
-            if k in out and k in ref:
-                errors.append(np.nanmax(np.linalg.norm(out[k] - ref[k], axis=1)))
+            if k in out and k in ref:     # the points both runs give (a frame of
+                d = np.linalg.norm(out[k] - ref[k], axis=1)     # none has no error)
+                if np.isfinite(d).any():
+                    errors.append(np.nanmax(d))
     e = 1e3 * np.array(errors) if errors else np.array([np.nan])
     c = pipe.labeller.counts()
     bound = placeable(model, occ, params['labelling.distance_tolerance'])
