@@ -98,8 +98,8 @@ class MarkerDistances:
             self.component_of[g] = c
         self.shapes = self._body_shapes(model)
         self._fits = {}      # (component, body) -> (its markers' positions, joints moved)
-        # Per marker: the other ends of its distances, and minus the number of its
-        # component's distances that match one of its own (`search`'s order).
+        # Per marker (`search`'s order): its distances' other ends; minus how many of its
+        # component's distances match one of its own.
         self._near = [{int(o) for o in others} for others, _ in self.neighbours]
         self._alike = np.zeros(n_m, int)
         for comp in self.components:
@@ -196,8 +196,7 @@ class MarkerDistances:
                 ok = np.isfinite(where[markers]).all(axis=1)
                 if ok.sum() < self.dim or not len(jidx):
                     continue
-                # the body's last fit, where its markers have not moved since (a frame's
-                # searches ask again after each body placed)
+                # the body's last fit where its markers have not moved (searches ask again)
                 key = where[markers].tobytes()
                 last = self._fits.get((comp, b))
                 if last is None or last[0] != key:
@@ -327,7 +326,7 @@ class _Search:
 
     def __init__(self, graph, order, cloud, free, where, allowed, order_by, joints):
         self.g, self.order, self.cloud = graph, order, cloud
-        # the markers' positions then the fixed points', as the distances' other ends count
+        # markers then fixed points, as the distances' other ends count
         self.ends = np.vstack([where, graph.fixed])
         self.free, self.where, self.joints = free.copy(), self.ends[:len(where)], joints
         self.allowed, self.order_by = allowed, order_by
