@@ -146,8 +146,7 @@ class FramePath:
         proj = pipe.projector
         if proj is not None and (proj.method == 'kcp' and proj.compiled or proj.method == 'kc'
                                  and getattr(proj, '_kc_kernel', None) is not None) \
-                and isinstance(pipe._estimator, NewmarkPath) \
-                and getattr(pipe, 'labeller', None) is None:
+                and isinstance(pipe._estimator, NewmarkPath):
             path = cls(pipe)
         pipe.__dict__['_frame_path'] = path
         return path

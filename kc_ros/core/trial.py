@@ -61,7 +61,8 @@ def push_rows(pipe, t, markers, tags, k0=0, k1=None, rows=None, r=0, arrays=None
     out_tags, dropped = [], []
     k = k0
     while k < k1:
-        path = FramePath.of(pipe) if T is not None else None
+        # a labelled frame goes through push (labels first, then the compiled step)
+        path = FramePath.of(pipe) if T is not None and pipe.labeller is None else None
         if path is not None:
             if rows is None or len(rows) < r + k1 - k:
                 size = max(r + k1 - k, 2 * r)

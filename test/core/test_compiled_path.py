@@ -196,6 +196,40 @@ def test_kc_chain_batch_is_push_frame_by_frame():
     assert FramePath.of(pipe).declined['track_free'] > 0.5 * len(t)
 
 
+def test_labelled_frames_go_the_compiled_way_as_push():
+    # Labels first (repair or full), then the compiled step: the numbers and the labels
+    # of the Python way, on swapped labels and on shuffled clouds with ghosts.
+    t, m = chain_trial(duration=0.4, rate=100.0, noise=0.001, n_bodies=5, per_body=7)
+    model = chain_model(5, 7)
+    params = load_params(None, {'smoother.cutoff_hz': 6.0,
+                                'labelling.distance_tolerance': 0.005})
+    m = m.copy()
+    m[12:20, 3] = np.nan                    # an occluded marker
+    swapped = m.copy()
+    swapped[20:24, [0, 1]] = m[20:24, [1, 0]]
+    rng = np.random.default_rng(3)
+    clouds = []
+    for frame in m:
+        seen = frame[np.isfinite(frame).all(axis=1)]
+        pts = np.concatenate([seen, rng.uniform(-1.0, 1.0, (3, 3))])
+        clouds.append(pts[rng.permutation(len(pts))])
+    tags = list(range(len(t)))
+    for mode, frames in (('repair', swapped), ('full', clouds)):
+        p = params.replace({'input.labelling': mode})
+        want, want_tags, want_drops = reference(model, p, t, frames, tags)
+        pipe = Pipeline(model, p)
+        ests = [e for k in range(len(t)) for e in pipe.push(t[k], frames[k], tag=k)]
+        assert_same(want, Trajectory.from_estimates(ests))
+        assert [e.tag for e in ests] == want_tags and not want_drops
+        assert FramePath.of(pipe).compiled_frames >= 0.7 * len(t), FramePath.of(pipe).declined
+        slow = Pipeline(model, p)
+        slow.compiled = False
+        for k in range(len(t)):
+            slow.push(t[k], frames[k])
+        assert pipe.labeller.counts() == slow.labeller.counts()
+        assert pipe.labeller.counts()['relabelled' if mode == 'repair' else 'ghosts'] > 0
+
+
 def test_frames_after_an_unseen_body_go_the_compiled_way_as_push():
     # The last body of the chain unseen for 30 frames: its points are undetermined (held)
     # and the frames after the first of them are ordinary until its markers come back
