@@ -15,6 +15,8 @@ must fit the points too (Kabsch, 1976).
 
 import numpy as np
 
+from kc_ros.core.shape_kernels import rigid_fit
+
 # Nodes of one tree search at most, and of all the searches of one frame (`budget`): a
 # bound on the time of a frame with many ghosts or bodies alike.
 SEARCH_BUDGET = 1500
@@ -409,22 +411,3 @@ class _Search:
         if key <= self.best_key and self.best_assignment:
             return
         self.best_key, self.best_assignment = key, dict(self.assigned)
-
-
-def rigid_fit(shape, points, others=None):
-    """
-    The best proper rigid motion of ``shape`` onto ``points`` (rows matched).
-
-    Returns the RMS distance (m) of the points from the moved shape, and ``others`` (rows
-    in the shape's frame) moved with it.
-    """
-    ca, cb = shape.mean(axis=0), points.mean(axis=0)
-    a, b = shape - ca, points - cb
-    u, _, vt = np.linalg.svd(a.T @ b)
-    d = np.sign(np.linalg.det(u @ vt)) or 1.0
-    fix = np.ones(a.shape[1])
-    fix[-1] = d
-    r = (u * fix) @ vt        # rotation taking a's rows onto b's: a @ r ~ b
-    rms = float(np.sqrt(((a @ r - b) ** 2).sum(axis=1).mean()))
-    moved = None if others is None else (np.asarray(others) - ca) @ r + cb
-    return rms, moved

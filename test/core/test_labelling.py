@@ -540,3 +540,29 @@ def test_labelling_parameters():
     with pytest.raises(ParamError, match='labelling needs its distances'):
         Pipeline(open_model, load_params(None, {'input.labelling': 'full',
                                                 'calibration.frames': 10}))
+
+
+def test_the_compiled_rigid_fit_is_the_numpy_one():
+    from scipy.spatial.transform import Rotation
+    from kc_ros.core.shape_kernels import rigid_fit, rigid_fit_reference
+    rng = np.random.default_rng(5)
+    for dim in (2, 3):
+        for k in range(200):
+            n = int(rng.integers(dim, 8))
+            shape = rng.standard_normal((n, dim))
+            rot = Rotation.random(random_state=k).as_matrix()
+            if dim == 2:
+                c, s = np.cos(k), np.sin(k)
+                rot = np.array([[c, -s], [s, c]])
+            mirror = np.eye(dim)
+            mirror[0, 0] = -1.0 if k % 3 == 0 else 1.0     # a mirror image: no proper fit
+            pts = shape @ mirror @ rot + rng.standard_normal(dim) \
+                + 0.01 * rng.standard_normal((n, dim))
+            others = rng.standard_normal((2, dim))
+            rms, moved = rigid_fit(shape, pts, others)
+            want_rms, want_moved = rigid_fit_reference(shape, pts, others)
+            assert abs(rms - want_rms) <= 1e-12
+            np.testing.assert_allclose(moved, want_moved, rtol=0, atol=1e-12)
+            assert rigid_fit(shape, pts)[1] is None
+            if k % 3:
+                assert rms < 0.05     # the noise: the proper motion found
