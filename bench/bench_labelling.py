@@ -156,7 +156,7 @@ def clouds(markers, rng, ghosts, dim):
 
 def bench_repair(label, model, params, t, markers, rng):
     clean, base_time, _, _ = run(model, params, t, markers)
-    repaired, rep_time, pipe, _ = run(model, params, t, markers, 'repair')
+    repaired, rep_time, clean_pipe, _ = run(model, params, t, markers, 'repair')
     same = clean.keys() == repaired.keys() and all(
         np.array_equal(clean[k], repaired[k], equal_nan=True) for k in clean)
     swapped, events = nearby_swaps(markers, rng)
@@ -173,7 +173,7 @@ def bench_repair(label, model, params, t, markers, rng):
     print(f'| {label} | repair | {len(events)} swaps: undone within 2 frames '
           f'{100 * undone / n:.1f} %, at once {100 * at_once / n:.1f} % | relabelled '
           f'{pipe.labeller.relabelled} | clean trial bit for bit: {"yes" if same else "NO"} | '
-          f'step x{rep_time / base_time:.2f} ({share(pipe, rep_time, t)}) |')
+          f'step x{rep_time / base_time:.2f} ({share(clean_pipe, rep_time, t)}) |')
 
 
 def bench_full(label, model, params, t, markers, rng, ghosts):
@@ -241,6 +241,12 @@ def placeable(model, occ, tol):
     return det.sum() / max(seen.sum(), 1)
 
 
+def warm(model, params, t, markers, frames=10):
+    """Each mode run on a few frames first: kernels loaded (or compiled) are not timed."""
+    for mode in ('off', 'repair', 'full'):
+        run(model, params, t[:frames], markers[:frames], mode)
+
+
 def share(pipe, step, t):
     """The step over the same step without its labelling (one run: no load between)."""
     own = pipe.labelling_s / len(t)
@@ -264,6 +270,7 @@ def main(argv=None):
         if loaded is None:
             print(f'| {label} | skipped: trial file absent in {args.data} | | | |')
             continue
+        warm(*loaded)
         rng = np.random.default_rng(args.seed)
         bench_repair(label, *loaded, rng)
         bench_full(label, *loaded, rng, ghosts)
