@@ -153,7 +153,7 @@ def relay(qos_depth, plain):
 class Receiver:
     """This process: arrival times of the outputs, and the node's diagnostics."""
 
-    def __init__(self, domain, topic, kind):
+    def __init__(self, domain, topic, kind, everything=False):
         from diagnostic_msgs.msg import DiagnosticArray
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain)
@@ -167,6 +167,16 @@ class Receiver:
         if topic != '/relay/markers':
             self.subs.append(self.node.create_subscription(
                 DiagnosticArray, '/diagnostics', self._on_diag, QoSProfile(depth=100)))
+        if everything and topic != '/relay/markers':   # as a recorder: bytes, not decoded
+            from sensor_msgs.msg import JointState, PointCloud2
+            from kc_ros.ros.views import TOPICS
+            outputs = [('/consistent/markers', PointCloud2),
+                       ('/consistent/velocities', PointCloud2),
+                       ('/consistent/accelerations', PointCloud2), ('/joint_states', JointState),
+                       ('/consistent/coordinates', kind)] + [('/' + t, k) for t, k in TOPICS]
+            self.subs += [self.node.create_subscription(k, t, lambda _: None,
+                                                        QoSProfile(depth=10000), raw=True)
+                          for t, k in outputs if t != topic]
 
     def _on_output(self, msg):
         now = time.time_ns()
@@ -214,14 +224,18 @@ def held_block(lat):
     return held
 
 
-def run_subject(command, topic, kind, kind_name, rates, seconds, domain):
-    """Start one subscriber process (relay or node), run every rate; return rows."""
+def run_subject(command, topic, kind, kind_name, rates, seconds, domain, everything=False):
+    """
+    Start one subscriber process (relay or node), run every rate; return rows.
+    ``everything``: the receiver subscribes to every output of the node too.
+    """
     from sensor_msgs.msg import PointCloud2
     from trajectory_msgs.msg import JointTrajectory
     env = _env(domain)
     log = tempfile.TemporaryFile('w+')   # not a pipe: a full pipe would block it
     proc = subprocess.Popen(command, env=env, stderr=log)
-    rx = Receiver(domain, topic, PointCloud2 if topic == '/relay/markers' else JointTrajectory)
+    rx = Receiver(domain, topic, PointCloud2 if topic == '/relay/markers' else JointTrajectory,
+                  everything)
     rows = []
     try:
         if not rx.spin_until(lambda: all(s.get_publisher_count() for s in rx.subs), 120.0):
@@ -307,6 +321,9 @@ def main(argv=None):
     ap.add_argument('--auto', action='store_true',
                     help="smoother.cutoff_hz: auto, the search during the measured frames")
     ap.add_argument('--no-relay', action='store_true', help='measure the node only')
+    ap.add_argument('--all-outputs', action='store_true',
+                    help='subscribe to all nine outputs, as a recorder does (the node encodes '
+                         'and publishes only the topics with subscribers)')
     ap.add_argument('--baseline', metavar='FILE',
                     help='a node script to run instead of kc_ros.ros.node (an earlier '
                          'version, for a before/after), the relay then on rclpy.spin')
@@ -332,6 +349,8 @@ def main(argv=None):
           'consistent/coordinates)' + (f'; node parameters {" ".join(args.param)}'
                                        if args.param else '')
           + ('; auto search during the measurement' if args.auto else '')
+          + ('; every output subscribed' if args.all_outputs else
+             '; only consistent/coordinates and /diagnostics subscribed')
           + (f'; node {args.baseline}, relay on rclpy.spin' if args.baseline else ''))
     print(f'{"model":<26}{"Hz":>5}{"who":>6}{"sent":>6}{"back":>6}{"lost":>5}{"held":>5}'
           f'{"p50":>7}{"p99":>7}{"max":>7}{"in":>6}{"miss":>5}  (ms)')
@@ -360,7 +379,7 @@ def main(argv=None):
             for who, command, topic in runs:
                 print(f'  {label} at {rate:g} Hz: {who} ...', file=sys.stderr, flush=True)
                 r, = run_subject(command, topic, None, name, [rate], args.seconds,
-                                 args.domain + i)
+                                 args.domain + i, args.all_outputs)
                 lat = r['lat']
                 held = held_block(lat) if args.auto and who == 'node' else \
                     np.zeros(len(lat), bool)

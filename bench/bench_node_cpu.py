@@ -3,11 +3,14 @@ CPU time per frame of the live node's frame callback, against Pipeline.step alon
 
 A figure that contention on a shared machine leaves alone (thread CPU time, not wall
 time): ``KcNode._on_markers`` (conversion, the stream, the output messages, publishing;
-no subscriber, one process) fed the clouds of bench/bench_node.py, and `Pipeline.step`
-on the same frames. ``--node FILE`` measures the node class of another node module (an
-earlier version, for a before/after).
+one process) fed the clouds of bench/bench_node.py, and `Pipeline.step` on the same
+frames. The node encodes and publishes only the outputs with subscribers:
+``--subscribed`` says which count as subscribed (default all nine, as a recorder of every
+topic; ``coordinates``: consistent/coordinates alone; ``none``). ``--node FILE``
+measures the node class of another node module (an earlier version, for a before/after).
 
     python bench/bench_node_cpu.py [--models fourbar walk] [--node FILE]
+                                   [--subscribed all|coordinates|none]
 """
 
 import argparse
@@ -35,6 +38,16 @@ def node_class(path):
     return module.KcNode
 
 
+class Subscribers:
+    """Stands for a publisher in the node's subscriber check."""
+
+    def __init__(self, subscribed):
+        self.count = int(subscribed)
+
+    def get_subscription_count(self):
+        return self.count
+
+
 def cpu_ms(fn, items, skip):
     out = []
     for item in items:
@@ -50,6 +63,8 @@ def main(argv=None):
     ap.add_argument('--seconds', type=float, default=4.0)
     ap.add_argument('--node', metavar='FILE', help='another node module (its KcNode)')
     ap.add_argument('--domain', type=int, default=33)
+    ap.add_argument('--subscribed', choices=('all', 'coordinates', 'none'), default='all',
+                    help='the outputs counted as subscribed')
     args = ap.parse_args(argv)
     import rclpy
     from std_msgs.msg import Header
@@ -57,7 +72,8 @@ def main(argv=None):
     from kc_ros import config_path, load_model, load_params, Pipeline
     from kc_ros.ros.conversions import cloud_from_points, stamp_from_ns
     cls = node_class(args.node)
-    print(f'thread CPU ms per frame (p50 / p99){" of " + args.node if args.node else ""}')
+    print(f'thread CPU ms per frame (p50 / p99){" of " + args.node if args.node else ""}; '
+          f'outputs subscribed: {args.subscribed}')
     for name in args.models:
         file, label, rate = MODELS[name]
         path = config_path(file)
@@ -67,6 +83,10 @@ def main(argv=None):
                    domain_id=args.domain)
         try:
             node = cls()
+            if hasattr(node, '_outputs'):     # the subscribers the node sees
+                node._outputs = [(n, Subscribers(args.subscribed == 'all' or (
+                    args.subscribed == 'coordinates' and n == 'consistent/coordinates')))
+                    for n, _ in node._outputs]
             clouds = [cloud_from_points(m, Header(stamp=stamp_from_ns(
                 10**18 + round(k * 1e9 / rate)), frame_id='bench'))
                 for k, m in enumerate(markers)]

@@ -111,6 +111,7 @@ class KcNode(Node):
                           kind, name, qos_out, qos_overriding_options=_QOS_OVERRIDES))
                          for name, kind in VIEW_TOPICS)   # kc_ros.ros.views
         self._output = None   # the FrameOutput of the model last published
+        self._outputs = [(n, p) for n, p in self._pub.items() if n != '/diagnostics']
         self._sub = self.create_subscription(self._input.msg_class, 'markers',
                                              self._on_markers, qos_in,
                                              qos_overriding_options=_QOS_OVERRIDES)
@@ -189,21 +190,28 @@ class KcNode(Node):
                 self._drop(drop)
             except Exception as exc:
                 self._internal('logging a dropped frame', exc)
+        if not step.outputs:
+            return
+        # a topic without subscribers is neither encoded nor published (0.5 us to ask)
+        wanted = {name for name, pub in self._outputs if pub.get_subscription_count()}
         for item in step.outputs:
             try:
-                messages = self._messages(item.estimate)   # all first: a frame goes out whole
+                messages = self._messages(item.estimate, wanted)   # all first: a frame whole
                 for name, message in messages:
                     self._pub[name].publish(message)
             except Exception as exc:   # counted as the frame's drop, published or not
                 self._stream.stats.dropped['internal_error'] += 1
                 self._internal('publishing a frame', exc)
 
-    def _messages(self, est):
-        """The output messages of one estimate, (topic, bytes); a new model, a new encoder."""
+    def _messages(self, est, wanted=None):
+        """
+        The output messages of one estimate, (topic, bytes), of the topics ``wanted`` (all
+        if None); a new model, a new encoder.
+        """
         model = self._stream.pipeline.model
         if self._output is None or self._output.model is not model:
             self._output = FrameOutput(model)
-        return self._output.serialized(est)
+        return self._output.serialized(est, wanted)
 
     def _drop(self, drop):
         """Log a dropped frame: a warning per reason at most once a second."""

@@ -20,6 +20,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from kc_ros.io.cdr import FrameEncoder
 from kc_ros.ros.view_cdr import ViewEncoder
+from kc_ros.ros.views import JOINT_ACCELERATIONS, JOINT_STATES, POSES, SKELETON
 
 # gc thresholds after start-up: young generation, then the older ones (Python's 700, 10, 10)
 GC_THRESHOLDS = (20_000, 20, 100)
@@ -60,9 +61,27 @@ class FrameOutput:
         self.model = model
         self._encoder, self._views = FrameEncoder(model), ViewEncoder(model)
         self._frame_ids = {}   # frame_id -> its bytes with the NUL
+        enc, views = self._encoder, self._views
+        # topic -> encoder of (est, header bytes, sec, nanosec, frame id), in `serialized` order
+        self._topics = (
+            ('consistent/markers', lambda e, h, s, n, f: enc.status_cloud(h, e.points,
+                                                                          e.point_status)),
+            ('consistent/velocities', lambda e, h, s, n, f: enc.cloud(h, e.point_velocities)),
+            ('consistent/accelerations',
+             lambda e, h, s, n, f: enc.cloud(h, e.point_accelerations)),
+            ('joint_states', lambda e, h, s, n, f: enc.joint_state(h, e.q, e.qd)),
+            ('consistent/coordinates', lambda e, h, s, n, f: enc.trajectory(h, e.q, e.qd,
+                                                                            e.qdd)),
+            (SKELETON, lambda e, h, s, n, f: views.skeleton_cdr(e.points, s, n, f)),
+            (POSES, lambda e, h, s, n, f: views.poses_cdr(e.points, s, n, f)),
+            (JOINT_STATES, lambda e, h, s, n, f: views.joint_state_cdr(e, s, n, f)),
+            (JOINT_ACCELERATIONS, lambda e, h, s, n, f: views.accelerations_cdr(e)))
 
-    def serialized(self, est):
-        """The messages of `est`, stamped with its tag (the input's header)."""
+    def serialized(self, est, wanted=None):
+        """
+        The messages of `est`, stamped with its tag (the input's header): those of the
+        topics in ``wanted`` only, if given (a topic nobody subscribes to is not encoded).
+        """
         header = est.tag
         sec, nanosec, frame_id = header.stamp.sec, header.stamp.nanosec, header.frame_id
         enc = self._encoder
@@ -70,9 +89,8 @@ class FrameOutput:
         fid = self._frame_ids.get(frame_id)
         if fid is None:
             fid = self._frame_ids[frame_id] = frame_id.encode() + b'\x00'
-        return [('consistent/markers', enc.status_cloud(head, est.points, est.point_status)),
-                ('consistent/velocities', enc.cloud(head, est.point_velocities)),
-                ('consistent/accelerations', enc.cloud(head, est.point_accelerations)),
-                ('joint_states', enc.joint_state(head, est.q, est.qd)),
-                ('consistent/coordinates', enc.trajectory(head, est.q, est.qd, est.qdd))
-                ] + self._views.serialized(est, sec, nanosec, fid)
+        out = []
+        for topic, encode in self._topics:
+            if wanted is None or topic in wanted:
+                out.append((topic, encode(est, head, sec, nanosec, fid)))
+        return out

@@ -237,7 +237,7 @@ def test_callbacks_catch_everything(node_here, trial, monkeypatch):
     node = node_here
     cloud = clouds(trial[:1], stream_start(1))[0]
 
-    def broken(est):
+    def broken(est, wanted=None):
         raise ValueError('cannot convert')
     monkeypatch.setattr(node, '_messages', broken)
     node._on_markers(cloud, {'publication_sequence_number': 1})
@@ -266,3 +266,49 @@ def test_callbacks_catch_everything(node_here, trial, monkeypatch):
     assert 'cannot be applied' in result.reason and 'no memory for it' in result.reason
     assert node._params['smoother.gamma'] == 3.5 and node._params['diagnostics_period'] == 1.0
     assert node._timer is timer and len(list(node.timers)) == timers   # no timer leaked
+
+
+class Subscribed(Sink):
+    """A publisher with a number of subscribers."""
+
+    def __init__(self, count):
+        super().__init__()
+        self.count = count
+
+    def get_subscription_count(self):
+        return self.count
+
+
+def test_outputs_nobody_subscribes_to_are_not_encoded(node_here, trial):
+    from rclpy.serialization import deserialize_message
+    from trajectory_msgs.msg import JointTrajectory
+    from visualization_msgs.msg import Marker, MarkerArray
+    node = node_here
+    listened = {'consistent/coordinates', 'consistent/skeleton'}
+    pubs = {name: Subscribed(int(name in listened)) for name, _ in node._outputs}
+    assert listened < set(pubs) and len(pubs) == 9
+    node._outputs = list(pubs.items())
+    node._pub.update(pubs)
+    encoded = []
+    real = node._messages
+
+    def spy(est, wanted=None):
+        out = real(est, wanted)
+        encoded.append([name for name, _ in out])
+        return out
+    node._messages = spy
+    frames = clouds(trial[:3], stream_start(1))
+    for k, cloud in enumerate(frames):
+        node._on_markers(cloud, {'publication_sequence_number': k + 1})
+    assert encoded == [['consistent/coordinates', 'consistent/skeleton']] * 3
+    for name, pub in pubs.items():
+        assert len(pub.messages) == (3 if name in listened else 0), name
+    first = deserialize_message(pubs['consistent/skeleton'].messages[0], MarkerArray)
+    assert first.markers[0].action == Marker.DELETEALL    # the first skeleton encoded
+    coords = [deserialize_message(m, JointTrajectory) for m in pubs['consistent/coordinates']
+              .messages]
+    assert [c.header.stamp for c in coords] == [c.header.stamp for c in frames]
+    pubs['consistent/velocities'].count = 2               # a subscriber joins
+    node._on_markers(clouds(trial[3:4], stream_start(1))[0], {'publication_sequence_number': 4})
+    assert encoded[-1] == ['consistent/velocities', 'consistent/coordinates',
+                           'consistent/skeleton']

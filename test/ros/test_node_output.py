@@ -92,6 +92,18 @@ def test_serialized_messages_equal_the_built_ones(cases):
                 assert deserialize_message(data, KINDS[name]) == as_received(msg), name
 
 
+def test_serialized_topics_wanted_are_those_of_all(cases):
+    """Only the topics asked for, the bytes and order of all of them (fresh outputs each)."""
+    for model, ests in cases:
+        whole = FrameOutput(model)
+        everything = [whole.serialized(est) for est in ests]
+        for wanted in ({'consistent/coordinates'}, {'consistent/skeleton', 'joint_states'},
+                       set(KINDS), set()):
+            out = FrameOutput(model)
+            for est, full in zip(ests, everything):
+                assert out.serialized(est, wanted) == [(n, b) for n, b in full if n in wanted]
+
+
 def test_serialized_publishing_through_dds(cases):
     model, ests = cases[1]   # 3D: bodies, poses, angles
     pub_ctx, sub_ctx = Context(), Context()
