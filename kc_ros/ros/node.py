@@ -98,20 +98,22 @@ class KcNode(Node):
         # keep-last, volatile; a best-effort reader matches reliable writers too
         qos_in = QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
                             durability=DurabilityPolicy.VOLATILE)
-        qos_out = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
-        self._pub = {name: self.create_publisher(kind, name, qos_out,
+
+        def qos_out():   # one per publisher: rclpy applies a qos_overrides to it in place
+            return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
+        self._pub = {name: self.create_publisher(kind, name, qos_out(),
                                                  qos_overriding_options=_QOS_OVERRIDES)
                      for name, kind in (
             ('consistent/markers', PointCloud2), ('consistent/velocities', PointCloud2),
             ('consistent/accelerations', PointCloud2),
             ('consistent/coordinates', JointTrajectory), ('joint_states', JointState),
-            ('/diagnostics', DiagnosticArray))}
-        self._pub.update((name, self.create_publisher(
-                          kind, name, qos_out, qos_overriding_options=_QOS_OVERRIDES))
-                         for name, kind in VIEW_TOPICS)   # kc_ros.ros.views
+            ('/diagnostics', DiagnosticArray)) + VIEW_TOPICS}   # kc_ros.ros.views
         self._output = None   # the FrameOutput of the model last published
+        # outputs published only with subscribers, but those kept for late joiners always
         self._outputs = [(n, p) for n, p in self._pub.items() if n != '/diagnostics']
+        self._kept = {n for n, p in self._outputs
+                      if p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL}
         self._sub = self.create_subscription(self._input.msg_class, 'markers',
                                              self._on_markers, qos_in,
                                              qos_overriding_options=_QOS_OVERRIDES)
@@ -194,6 +196,7 @@ class KcNode(Node):
             return
         # a topic without subscribers is neither encoded nor published (0.5 us to ask)
         wanted = {name for name, pub in self._outputs if pub.get_subscription_count()}
+        wanted |= self._kept
         for item in step.outputs:
             try:
                 messages = self._messages(item.estimate, wanted)   # all first: a frame whole

@@ -312,3 +312,23 @@ def test_outputs_nobody_subscribes_to_are_not_encoded(node_here, trial):
     node._on_markers(clouds(trial[3:4], stream_start(1))[0], {'publication_sequence_number': 4})
     assert encoded[-1] == ['consistent/velocities', 'consistent/coordinates',
                            'consistent/skeleton']
+
+
+def test_an_output_kept_for_late_joiners_is_published_without_subscribers(trial):
+    context = Context()
+    rclpy.init(context=context, domain_id=new_domain())
+    node = kc_node.KcNode(context=context, parameter_overrides=[
+        Parameter('model', value='fourbar.yaml'),
+        Parameter('qos_overrides./joint_states.publisher.durability', value='transient_local')])
+    try:
+        assert node._kept == {'joint_states'}
+        pubs = {name: Subscribed(0) for name, _ in node._outputs}
+        node._outputs = list(pubs.items())
+        node._pub.update(pubs)
+        for k, cloud in enumerate(clouds(trial[:2], stream_start(2))):
+            node._on_markers(cloud, {'publication_sequence_number': k + 1})
+        assert {name: len(p.messages) for name, p in pubs.items() if p.messages} == \
+            {'joint_states': 2}
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
