@@ -92,3 +92,86 @@ def rigid_fit_reference(shape, points, others=None):
     rms = float(np.sqrt(((a @ r - b) ** 2).sum(axis=1).mean()))
     moved = None if others is None else (np.asarray(others) - ca) @ r + cb
     return rms, moved
+
+
+@njit(cache=True, inline='always')
+def _row_sum(a, n):
+    """sum(a[:n]) in the order of NumPy's pairwise summation (rows of up to 128 terms)."""
+    if n < 8:
+        s = 0.0
+        for k in range(n):
+            s += a[k]
+        return s
+    r = np.empty(8)
+    for k in range(8):
+        r[k] = a[k]
+    k = 8
+    while k + 8 <= n:
+        for j in range(8):
+            r[j] += a[k + j]
+        k += 8
+    s = (r[0] + r[1]) + (r[2] + r[3]) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while k < n:
+        s += a[k]
+        k += 1
+    return s
+
+
+@njit(cache=True)
+def candidates(cloud, free, allowed, use_allowed, ends, others, lengths, tols, order,
+               use_order):
+    """
+    The points a marker may take in the tree search (`shape_match._Search.run`), best
+    first: (points, their squared distance errors, distances checked).
+
+    A free point (and ``allowed``, if ``use_allowed``) within ``tols`` of every distance
+    ``lengths`` to the placed ends ``ends[others]`` (NaN rows: not placed); ranked by
+    ``order`` plus the error (``use_order``), else the error, ties in point order.
+    The arithmetic of the NumPy expressions it replaces, in their order.
+    """
+    k, dim = cloud.shape
+    m = others.shape[0]
+    ok = np.zeros(m, np.bool_)
+    n_ok = 0
+    for j in range(m):
+        fin = True
+        for c in range(dim):
+            v = ends[others[j], c]
+            if not (v - v == 0.0):
+                fin = False
+        ok[j] = fin
+        n_ok += fin
+    idx = np.empty(k, np.int64)
+    err = np.empty(k)
+    e = np.empty(m)
+    n = 0
+    for u in range(k):
+        if not free[u] or (use_allowed and not allowed[u]):
+            continue
+        good = True
+        q = 0
+        for j in range(m):
+            if not ok[j]:
+                continue
+            s = 0.0
+            for c in range(dim):
+                d = cloud[u, c] - ends[others[j], c]
+                s += d * d
+            x = abs(math.sqrt(s) - lengths[j])
+            if not x <= tols[j]:
+                good = False
+                break
+            e[q] = x * x
+            q += 1
+        if not good:
+            continue
+        idx[n] = u
+        err[n] = _row_sum(e, q) if n_ok else 0.0
+        n += 1
+    idx, err = idx[:n], err[:n]
+    rank = err.copy()
+    if use_order:
+        for r in range(n):
+            rank[r] = order[idx[r]] + err[r]
+    sort = np.argsort(rank, kind='mergesort')
+    return idx[sort], err[sort], n_ok

@@ -15,7 +15,7 @@ must fit the points too (Kabsch, 1976).
 
 import numpy as np
 
-from kc_ros.core.shape_kernels import rigid_fit
+from kc_ros.core.shape_kernels import candidates, rigid_fit
 
 # Nodes of one tree search at most, and of all the searches of one frame (`budget`): a
 # bound on the time of a frame with many ghosts or bodies alike.
@@ -352,24 +352,18 @@ class _Search:
             return
         i = self.order[depth]
         others, lengths = self.g.neighbours[i]
-        pos = self.ends[others]
-        ok = np.isfinite(pos).all(axis=1)
-        cand = self.free.copy()
-        if self.allowed is not None:
-            cand &= self.allowed[i]
-        idx = np.flatnonzero(cand)
+        tols = self.g.tols[i]
+        allowed, order = self.allowed, self.order_by
+        idx, e, n_ok = candidates(
+            self.cloud, self.free, allowed[i] if allowed is not None else self.free,
+            allowed is not None, self.ends, others, lengths, tols,
+            order[i] if order is not None else lengths, order is not None)
         if idx.size:
-            if ok.any():
-                e = np.abs(np.linalg.norm(self.cloud[idx, None, :] - pos[ok][None], axis=2)
-                           - lengths[ok])
-                good = (e <= self.g.tols[i][ok]).all(axis=1)
-                idx, e = idx[good], (e[good] ** 2).sum(axis=1)
-            else:
-                e = np.zeros(idx.size)
-            rank = e if self.order_by is None else self.order_by[i, idx] + e
-            sole = idx.size == 1 and ok.sum() == 1 and self._by_chance(
-                lengths[ok][0], self.g.tols[i][ok][0]) <= SOLE_CHANCE
-            for k in np.argsort(rank, kind='stable'):
+            sole = False
+            if idx.size == 1 and n_ok == 1:
+                j = int(np.flatnonzero(np.isfinite(self.ends[others]).all(axis=1))[0])
+                sole = self._by_chance(lengths[j], tols[j]) <= SOLE_CHANCE
+            for k in range(idx.size):
                 u = int(idx[k])
                 self.free[u] = False
                 self.where[i] = self.cloud[u]

@@ -566,3 +566,51 @@ def test_the_compiled_rigid_fit_is_the_numpy_one():
             assert rigid_fit(shape, pts)[1] is None
             if k % 3:
                 assert rms < 0.05     # the noise: the proper motion found
+
+
+def candidates_numpy(cloud, free, allowed, ends, others, lengths, tols, order):
+    """The search's candidates as NumPy expressions (the code `candidates` replaced)."""
+    pos = ends[others]
+    ok = np.isfinite(pos).all(axis=1)
+    cand = free.copy()
+    if allowed is not None:
+        cand &= allowed
+    idx = np.flatnonzero(cand)
+    if ok.any():
+        e = np.abs(np.linalg.norm(cloud[idx, None, :] - pos[ok][None], axis=2) - lengths[ok])
+        good = (e <= tols[ok]).all(axis=1)
+        idx, e = idx[good], (e[good] ** 2).sum(axis=1)
+    else:
+        e = np.zeros(idx.size)
+    rank = e if order is None else order[idx] + e
+    sort = np.argsort(rank, kind='stable')
+    return idx[sort], e[sort], int(ok.sum())
+
+
+def test_the_search_candidates_are_those_of_the_numpy_expressions():
+    from kc_ros.core.shape_kernels import candidates
+    rng = np.random.default_rng(11)
+    for trial in range(300):
+        dim = 2 if trial % 4 == 0 else 3
+        k, m = int(rng.integers(0, 40)), int(rng.integers(1, 14))   # up to 13 distances
+        ends = rng.uniform(-1, 1, (20, dim))
+        ends[rng.random(20) < 0.3] = np.nan
+        others = rng.choice(20, m, replace=False)
+        centre = rng.uniform(-1, 1, dim)
+        lengths = np.linalg.norm(ends[others] - centre, axis=1)
+        lengths = np.where(np.isfinite(lengths), lengths, 0.5)
+        cloud = centre + 0.02 * rng.standard_normal((k, dim))
+        cloud[: k // 3] = rng.uniform(-1, 1, (k // 3, dim))    # points at other distances
+        if k > 4:
+            cloud[3] = cloud[2]                                  # a tie
+        tols = np.full(m, 0.08)
+        free = rng.random(k) < 0.8
+        allowed = rng.random(k) < 0.8 if trial % 2 else None
+        order = np.round(rng.random(k), 1) if trial % 3 else None
+        want = candidates_numpy(cloud, free, allowed, ends, others, lengths, tols, order)
+        got = candidates(cloud, free, free if allowed is None else allowed, allowed is not None,
+                         ends, others, lengths, tols, lengths if order is None else order,
+                         order is not None)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])      # the same bits
+        assert got[2] == want[2]
