@@ -6,8 +6,9 @@ modules) are compiled on first use, seconds each, and cached on disk: in the pac
 ``__pycache__`` when it is writable, else in numba's user cache, or in ``NUMBA_CACHE_DIR``
 (tools/env.sh sets it to a folder of the virtual environment). This verb runs every method
 (kcp, kc, ekf, raw), causal, with a lag and zero-lag, with and without outlier reweighting, on two
-tiny models (the 2D four-bar, a 3D chain of two bodies of five markers), and ``kc_bag
-process`` on a tiny four-bar bag, so that the first ``kc_bag process`` and the node's
+tiny models (the 2D four-bar, a 3D chain of two bodies of five markers), the labelling of
+its clouds (``input.labelling`` repair and full) on the chain, and ``kc_bag process`` on a
+tiny four-bar bag, so that the first ``kc_bag process`` and the node's
 first frame load the kernels instead of compiling them. tools/demo.sh runs it; after a
 colcon build, run ``kc_bag warm`` once.
 """
@@ -80,6 +81,13 @@ def warm():
                     'outliers.threshold': threshold,   # 0: the compiled frame path
                     'kalman.measurement_noise': 0.01, 'kalman.process_noise': 30.0})
                 Pipeline(model, p, zero_lag=zero_lag).run(t, markers)
+    model, t, markers = _trials()[-1]      # labelled clouds (input.labelling), 3D
+    rng = np.random.default_rng(0)
+    clouds = [m[rng.permutation(len(m))] for m in markers[:12]]
+    for mode, frames in (('repair', markers[:12]), ('full', clouds)):
+        pipe = Pipeline(model, load_params(None, overrides={'input.labelling': mode}))
+        for k in range(len(frames)):
+            pipe.push(t[k], frames[k])
     from kc_ros.core.pose_kernels import rigid_poses   # the node's consistent/poses
     rigid_poses(np.eye(4, 3), np.array([[0, 1, 2, 3]]), np.eye(4, 3)[None], np.empty((1, 7)),
                 np.zeros(1, bool))

@@ -33,6 +33,7 @@ from kc_ros.core.labelling import Labeller
 from kc_ros.core.model import calibrate
 from kc_ros.core.params import AUTO, load_params
 from kc_ros.core.pipeline_tuning import TuningMixin
+from kc_ros.core import shape_kernels
 from kc_ros.core.kc_projector import make_projector
 from kc_ros.core.smoother import NewmarkSmoother
 from kc_ros.core.trial import compiled_step, push_batch, run_trial
@@ -239,6 +240,8 @@ class Pipeline(TuningMixin):
         about half a second: a live node calls this before it subscribes, so that its first
         frames are not lost.
         """
+        if self.labeller is not None:
+            shape_kernels.warm_up()
         if self.projector is None:
             return
         q = np.random.default_rng(0).standard_normal(self.model.n_coords)

@@ -175,3 +175,13 @@ def candidates(cloud, free, allowed, use_allowed, ends, others, lengths, tols, o
             rank[r] = order[idx[r]] + err[r]
     sort = np.argsort(rank, kind='mergesort')
     return idx[sort], err[sort], n_ok
+
+
+def warm_up():
+    """Load (or compile) the kernels of this module on tiny inputs."""
+    shape = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    rigid_fit(shape, shape + 0.5, shape[:1])
+    rigid_fit(shape, shape)
+    free = np.ones(3, bool)
+    candidates(shape, free, free, True, shape, np.array([0, 1]), np.ones(2), np.ones(2),
+               np.zeros(3), True)

@@ -16,7 +16,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 # a fresh process: the demo's kc_bag process (its parameters file, a four-bar bag of its
-# own) and the node's use (a frame at a time), then what it compiled and loaded (numba's counts)
+# own), the node's use (a frame at a time) and unlabelled clouds, then what it compiled and
+# loaded (numba's counts)
 USE = """
 import json, sys, tempfile
 from pathlib import Path
@@ -33,6 +34,13 @@ pipe = Pipeline(load_model(config_path('fourbar.yaml')), params)
 for k in range(20):
     a = 0.03 * k
     pipe.step(0.01 * k, np.array([[2 * np.cos(a), 2 * np.sin(a), 0.0], [7.0, 4.0, 0.0]]))
+from kc_ros.studies.synthetic import chain_model, chain_trial
+t, m = chain_trial(duration=0.1, rate=100.0, n_bodies=2, per_body=5)
+labelled = Pipeline(chain_model(n_bodies=2, per_body=5),
+                    load_params(None, overrides={'input.labelling': 'full'}))
+for k in range(len(t)):     # a cloud in reverse order
+    labelled.push(t[k], m[k][::-1].copy())
+assert labelled.labeller.reacquisitions > 0
 d = kernels()
 print(json.dumps({'compiled': {n: sum(k.stats.cache_misses.values()) for n, k in d.items()
                                if k.stats.cache_misses},
