@@ -1,9 +1,13 @@
 """
-The rigid fit of `kc_ros.core.shape_match` compiled (numba): Kabsch's proper rotation.
+The inner loops of `kc_ros.core.shape_match` compiled (numba).
 
-The labeller fits each body's shape to its labelled points in every frame (its joint
-centres, the check of its shape); a fit of a few points is microseconds of arithmetic
-that NumPy's per-call costs (means, the SVD's wrapper, the determinant) made ~50 us.
+* `rigid_fit`: Kabsch's proper rotation of a body's shape onto its labelled points. The
+  labeller fits each body in every frame (its joint centres, the check of its shape); a
+  fit of a few points is microseconds of arithmetic that NumPy's per-call costs (means,
+  the SVD's wrapper, the determinant) made ~20-50 us. Its NumPy form,
+  `rigid_fit_reference`, is the tests' reference (they agree to round-off).
+* `candidates`: the points a marker may take at a node of the interpretation tree, with
+  NumPy's arithmetic in its order (the same bits: the search's choices do not change).
 """
 
 import math
