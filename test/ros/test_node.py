@@ -145,6 +145,18 @@ class NodeProcess:
     def stderr(self):
         return self.log.read_text()
 
+    def started(self, timeout=60.0):
+        """
+        Wait for this process's node to say its model (rclpy set up, its handlers in place):
+        an endpoint seen in the domain may be a node of an earlier process that DDS still
+        lists for a while.
+        """
+        deadline = time.monotonic() + timeout
+        while ']: model ' not in self.stderr():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f'the node did not start: {self.stderr()[-2000:]}')
+            time.sleep(0.02)
+
     def wait(self, timeout=30.0):
         return self.proc.wait(timeout=timeout)
 

@@ -153,6 +153,7 @@ def test_repeated_sigint_during_the_clean_up_ends_with_0(run):
     """ros2 launch sends SIGINT after the terminal's: every further one is ignored."""
     proc, side = run()
     side.endpoints('/markers', subscriptions=True)   # running
+    proc.started()        # this process's node, not an endpoint left by an earlier one
     proc.proc.send_signal(signal.SIGINT)
     deadline = time.monotonic() + 30.0
     while proc.proc.poll() is None and time.monotonic() < deadline:
