@@ -67,9 +67,11 @@ class CloudPlacement:
             <= PATH_TOLERANCES * self.tol        # markers seen last x points
         row = np.full(len(out), -1)
         row[last] = np.arange(int(last.sum()))
-        for i in np.flatnonzero(last & (labels >= 0)):
-            u = labels[i]
-            out[i] = near[row[i], u] and near[row[i]].sum() == 1 and near[:, u].sum() == 1
+        alone = near.sum(axis=1) == 1      # a marker with one point on its path
+        only = near.sum(axis=0) == 1       # a point on one marker's path
+        i = np.flatnonzero(last & (labels >= 0))
+        u = labels[i]
+        out[i] = near[row[i], u] & alone[row[i]] & only[u]
         return out
 
     def _rigid(self, labels, pts, P, sigma, keep=None):
