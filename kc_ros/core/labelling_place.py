@@ -31,6 +31,7 @@ After the gated assignment on the predictions (`kc_ros.core.labelling`):
 
 import numpy as np
 
+from kc_ros.core.shape_kernels import candidates
 from kc_ros.core.shape_match import JOINT_TOLERANCES
 
 # A marker whose rigid distances fail (this share or more; worst first, so that a ghost
@@ -335,16 +336,16 @@ def nothing_to_find(graph, comp, cloud, free, where):
     each has a distance to a marker (or fixed point) placed, and no free point lies at it
     (`MarkerDistances.search` finds nothing there, however it goes).
     """
-    pts = cloud[free]
+    ends = None
     for i in graph.components[comp]:
         if np.isfinite(where[i]).all():
             continue
+        if ends is None:    # markers, then fixed points: the distances' other ends
+            ends = np.vstack([where, graph.fixed])
         others, lengths = graph.neighbours[i]
-        pos = graph._positions(others, where)
-        ok = np.isfinite(pos).all(axis=1)
-        if not ok.any():
-            return False
-        e = np.abs(np.linalg.norm(pts[:, None, :] - pos[ok][None], axis=2) - lengths[ok])
-        if (e <= graph.tols[i][ok]).all(axis=1).any():
+        tols = graph.tols[i]
+        found, _, n_ok = candidates(cloud, free, free, False, ends, others, lengths, tols,
+                                    lengths, False)
+        if not n_ok or found.size:
             return False
     return True
