@@ -83,8 +83,11 @@ def test_walkthrough(tmp_path):
         assert side.spin_until(lambda: sub.get_publisher_count() > 0, 60.0), \
             f'{NODE} did not come up: {launch.output()}'
         hz = start(['ros2', 'topic', 'hz', OUTPUT, '--window', '20', '--spin-time', '3'], env)
-        echo = start(['ros2', 'topic', 'echo', '--once', '/diagnostics', '--no-daemon',
-                      '--spin-time', '3'], env)
+        # the type given: echo subscribes at once, without waiting to discover the
+        # publisher's type within its spin time (a loaded machine took longer: exit 1)
+        echo = start(['ros2', 'topic', 'echo', '--once', '/diagnostics',
+                      'diagnostic_msgs/msg/DiagnosticArray', '--no-daemon', '--spin-time', '3'],
+                     env)
         param = start(['ros2', 'param', 'set', NODE, 'outliers.threshold', '0.05',
                        '--no-daemon', '--spin-time', '0.5', '--timeout', '60'], env)
         procs += [hz, echo, param]
