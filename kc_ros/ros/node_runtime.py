@@ -20,7 +20,6 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from kc_ros.io.cdr import FrameEncoder
 from kc_ros.ros.view_cdr import ViewEncoder
-from kc_ros.ros.views import JOINT_ACCELERATIONS, JOINT_STATES, POSES, SKELETON
 
 # gc thresholds after start-up: young generation, then the older ones (Python's 700, 10, 10)
 GC_THRESHOLDS = (20_000, 20, 100)
@@ -61,21 +60,14 @@ class FrameOutput:
         self.model = model
         self._encoder, self._views = FrameEncoder(model), ViewEncoder(model)
         self._frame_ids = {}   # frame_id -> its bytes with the NUL
-        enc, views = self._encoder, self._views
-        # topic -> encoder of (est, header bytes, sec, nanosec, frame id), in `serialized` order
+        enc = self._encoder
+        # the node's own topics: encoder of (est, header bytes), in `serialized` order
         self._topics = (
-            ('consistent/markers', lambda e, h, s, n, f: enc.status_cloud(h, e.points,
-                                                                          e.point_status)),
-            ('consistent/velocities', lambda e, h, s, n, f: enc.cloud(h, e.point_velocities)),
-            ('consistent/accelerations',
-             lambda e, h, s, n, f: enc.cloud(h, e.point_accelerations)),
-            ('joint_states', lambda e, h, s, n, f: enc.joint_state(h, e.q, e.qd)),
-            ('consistent/coordinates', lambda e, h, s, n, f: enc.trajectory(h, e.q, e.qd,
-                                                                            e.qdd)),
-            (SKELETON, lambda e, h, s, n, f: views.skeleton_cdr(e.points, s, n, f)),
-            (POSES, lambda e, h, s, n, f: views.poses_cdr(e.points, s, n, f)),
-            (JOINT_STATES, lambda e, h, s, n, f: views.joint_state_cdr(e, s, n, f)),
-            (JOINT_ACCELERATIONS, lambda e, h, s, n, f: views.accelerations_cdr(e)))
+            ('consistent/markers', lambda e, h: enc.status_cloud(h, e.points, e.point_status)),
+            ('consistent/velocities', lambda e, h: enc.cloud(h, e.point_velocities)),
+            ('consistent/accelerations', lambda e, h: enc.cloud(h, e.point_accelerations)),
+            ('joint_states', lambda e, h: enc.joint_state(h, e.q, e.qd)),
+            ('consistent/coordinates', lambda e, h: enc.trajectory(h, e.q, e.qd, e.qdd)))
 
     def serialized(self, est, wanted=None):
         """
@@ -89,8 +81,6 @@ class FrameOutput:
         fid = self._frame_ids.get(frame_id)
         if fid is None:
             fid = self._frame_ids[frame_id] = frame_id.encode() + b'\x00'
-        out = []
-        for topic, encode in self._topics:
-            if wanted is None or topic in wanted:
-                out.append((topic, encode(est, head, sec, nanosec, fid)))
-        return out
+        return [(topic, encode(est, head)) for topic, encode in self._topics
+                if wanted is None or topic in wanted] + self._views.serialized(
+                    est, sec, nanosec, fid, wanted)

@@ -91,7 +91,7 @@ class ViewEncoder(ViewBuilder):
         self._templates = {}      # frame id -> the all-finite MarkerArray's template
         self._placed = model.dimension == 3 and any(b in model.shapes for b in model.bodies)
 
-    def serialized(self, est, sec, nanosec, frame_id):
+    def serialized(self, est, sec, nanosec, frame_id, wanted=None):
         """
         The (topic, bytes) of the views of `est`, as `messages` gives them.
 
@@ -102,12 +102,16 @@ class ViewEncoder(ViewBuilder):
             The stamp of the views' headers.
         frame_id : bytes
             The frame id with its NUL.
+        wanted : set of str, optional
+            Only these topics (a view nobody subscribes to is not encoded).
 
         """
-        return [(SKELETON, self.skeleton_cdr(est.points, sec, nanosec, frame_id)),
-                (POSES, self.poses_cdr(est.points, sec, nanosec, frame_id)),
-                (JOINT_STATES, self.joint_state_cdr(est, sec, nanosec, frame_id)),
-                (JOINT_ACCELERATIONS, self.accelerations_cdr(est))]
+        views = ((SKELETON, lambda: self.skeleton_cdr(est.points, sec, nanosec, frame_id)),
+                 (POSES, lambda: self.poses_cdr(est.points, sec, nanosec, frame_id)),
+                 (JOINT_STATES, lambda: self.joint_state_cdr(est, sec, nanosec, frame_id)),
+                 (JOINT_ACCELERATIONS, lambda: self.accelerations_cdr(est)))
+        return [(topic, encode()) for topic, encode in views
+                if wanted is None or topic in wanted]
 
     def skeleton_cdr(self, points, sec, nanosec, frame_id):
         """The MarkerArray of `ViewBuilder.skeleton`, in CDR."""
