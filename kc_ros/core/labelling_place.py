@@ -80,9 +80,7 @@ class CloudPlacement:
         Take the point from markers out of their distances (`RIGID_SHARE`, worst first);
         those of ``keep`` (bool per marker) keep theirs, out of the checks.
         """
-        where = np.full((self.model.n_markers, self.dim), np.nan)
-        on = labels >= 0
-        where[on] = pts[labels[on]]
+        where = self._where(labels, pts)
         with np.errstate(invalid='ignore'):
             d2 = np.where(np.isfinite(P).all(axis=1),
                           ((where - P) ** 2).sum(axis=1) / sigma ** 2, _BIG)
@@ -122,10 +120,9 @@ class CloudPlacement:
             free = (holder < 0) | others
             if not others.any() or free.sum() + strength[c] <= self.dim:
                 continue
-            where = np.full((self.model.n_markers, self.dim), np.nan)
-            mine = markers[labels[markers] >= 0]
-            where[mine] = pts[labels[mine]]
-            found = g.search(c, pts, free, where)
+            mine = np.full_like(labels, -1)
+            mine[markers] = labels[markers]
+            found = g.search(c, pts, free, self._where(mine, pts))
             if strength[c] + len(found) <= self.dim or not others[list(found.values())].any():
                 continue
             for k in {int(holder[u]) for u in found.values() if holder[u] >= 0}:
@@ -137,6 +134,13 @@ class CloudPlacement:
             for i, u in found.items():
                 labels[i], holder[u] = u, c
             strength[c] += len(found)
+
+    def _where(self, labels, pts):
+        """The markers' positions by their labels (NaN: no point), (n_markers, dim)."""
+        where = np.full((self.model.n_markers, self.dim), np.nan)
+        on = labels >= 0
+        where[on] = pts[labels[on]]
+        return where
 
     def _label_counts(self, labels):
         """Markers labelled per component (markers of no component left out)."""
@@ -150,9 +154,7 @@ class CloudPlacement:
         shared points of those kept (`MarkerDistances.shape_error`), else loses its labels.
         """
         g = self.graph
-        where = np.full((self.model.n_markers, self.dim), np.nan)
-        on = labels >= 0
-        where[on] = pts[labels[on]]
+        where = self._where(labels, pts)
         count = self._label_counts(labels)
         placed = [int(c) for c in np.flatnonzero(count)]
         if len(placed) < 2:
@@ -197,13 +199,12 @@ class CloudPlacement:
 
     def _extend(self, labels, pts, P, sigma, usable):
         """Markers without a point: found among the points left by the model's distances."""
-        g, n = self.graph, self.model.n_markers
+        g = self.graph
         free = np.ones(len(pts), bool)
         free[labels[labels >= 0]] = False
         if not free.any():
             return
-        where = np.full((n, self.dim), np.nan)
-        where[labels >= 0] = pts[labels[labels >= 0]]
+        where = self._where(labels, pts)
         todo = [c for c in range(len(g.components)) if (labels[g.components[c]] < 0).any()
                 and not nothing_to_find(g, c, pts, free, where)]
         if not todo:
@@ -340,8 +341,8 @@ def nothing_to_find(graph, comp, cloud, free, where):
     for i in graph.components[comp]:
         if np.isfinite(where[i]).all():
             continue
-        if ends is None:    # markers, then fixed points: the distances' other ends
-            ends = np.vstack([where, graph.fixed])
+        if ends is None:
+            ends = graph.ends(where)
         others, lengths = graph.neighbours[i]
         tols = graph.tols[i]
         found, _, n_ok = candidates(cloud, free, free, False, ends, others, lengths, tols,

@@ -209,6 +209,10 @@ class MarkerDistances:
                     out.setdefault(int(j), []).append((comp, p))
         return out
 
+    def ends(self, where):
+        """The distances' other ends: the markers' positions, then the fixed points."""
+        return np.vstack([where, self.fixed])
+
     def _positions(self, others, where):
         """Positions of marker indices / fixed codes; ``where`` (n_markers, dim), NaN unplaced."""
         pos = np.empty((len(others), self.dim))
@@ -328,8 +332,7 @@ class _Search:
 
     def __init__(self, graph, order, cloud, free, where, allowed, order_by, joints):
         self.g, self.order, self.cloud = graph, order, cloud
-        # markers then fixed points, as the distances' other ends count
-        self.ends = np.vstack([where, graph.fixed])
+        self.ends = graph.ends(where)
         self.free, self.where, self.joints = free.copy(), self.ends[:len(where)], joints
         self.allowed, self.order_by = allowed, order_by
         self.assigned = {}
